@@ -1,0 +1,286 @@
+"""Robot models: modified DH with optional Hayati beta, a 6-dof base and the tool of Eq. 21.
+
+Link i: ``Rx(alpha_{i-1}) Tx(a_{i-1}) Ry(beta_{i-1}) Tz(d_i) Rz(theta_i + q_i)``.
+Base: pose of the robot base in {S}, ``Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll)``.
+Tool: ``Rz(phi) Tx(a) Tz(d)`` from the last link frame to {E}.
+
+Internally lengths are mm and angles rad; :func:`model_from_dict` and :func:`model_to_dict`
+convert the ``arcpose.robot/1`` dictionary (degrees) at the edge. No file I/O here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from metrology.errors import InputError
+from metrology.frames import Array
+
+FORMAT = "arcpose.robot/1"
+LINK_FIELDS = ("alpha", "a", "beta", "d", "theta")
+BASE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
+TOOL_FIELDS = ("phi", "a", "d")
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A serial revolute robot. Arrays are mm and rad; ``links`` is (n, 5) in LINK_FIELDS order."""
+
+    name: str
+    links: Array  # (n, 5): alpha_{i-1}, a_{i-1}, beta_{i-1}, d_i, theta_i
+    tool: Array  # (3,): phi, a, d
+    base: Array = field(default_factory=lambda: np.zeros(6))  # x, y, z, roll, pitch, yaw
+    joint_limits: Array | None = None  # (n, 2) rad
+
+    @property
+    def n_joints(self) -> int:
+        return self.links.shape[0]
+
+    @property
+    def limits(self) -> Array:
+        if self.joint_limits is None:
+            return np.tile([-2 * math.pi, 2 * math.pi], (self.n_joints, 1))
+        return self.joint_limits
+
+    def vector(self) -> Array:
+        """All parameters as one vector: base (6), links (5 n, row by row), tool (3)."""
+        return np.concatenate([self.base, self.links.ravel(), self.tool])
+
+    def with_vector(self, p: Array) -> RobotModel:
+        p = np.asarray(p, dtype=float)
+        n = self.n_joints
+        return replace(
+            self, base=p[:6].copy(), links=p[6 : 6 + 5 * n].reshape(n, 5).copy(), tool=p[6 + 5 * n :].copy()
+        )
+
+    def with_base(self, base: Array) -> RobotModel:
+        return replace(self, base=np.asarray(base, dtype=float).copy())
+
+
+def parameter_names(n: int) -> list[str]:
+    """Names of :meth:`RobotModel.vector` entries, in the paper's style (a2 = a_{2} of link 3)."""
+    names = [f"base_{f}" for f in BASE_FIELDS]
+    for i in range(1, n + 1):
+        names += [f"alpha{i - 1}", f"a{i - 1}", f"beta{i - 1}", f"d{i}", f"theta{i}"]
+    return names + [f"tool_{f}" for f in TOOL_FIELDS]
+
+
+def parameter_is_angle(n: int) -> Array:
+    """Boolean mask of the angular entries of :meth:`RobotModel.vector`."""
+    link = [True, False, True, False, True]
+    return np.array([False] * 3 + [True] * 3 + link * n + [True, False, False])
+
+
+def _model(
+    name: str,
+    rows_deg_mm: list[list[float]],
+    tool: tuple[float, float, float],
+    limits_deg: list[tuple[float, float]],
+) -> RobotModel:
+    links = np.array(rows_deg_mm, dtype=float)
+    links[:, [0, 2, 4]] = np.radians(links[:, [0, 2, 4]])
+    return RobotModel(
+        name=name,
+        links=links,
+        tool=np.array([math.radians(tool[0]), tool[1], tool[2]]),
+        joint_limits=np.radians(np.array(limits_deg, dtype=float)),
+    )
+
+
+def _from_standard_dh(
+    name: str,
+    d: list[float],
+    a: list[float],
+    alpha_deg: list[float],
+    tool: tuple[float, float, float],
+    limits_deg: list[tuple[float, float]],
+) -> RobotModel:
+    """Convert standard DH (Rz(q) Tz(d) Tx(a) Rx(alpha)) to the modified form used here.
+
+    Tx and Rx commute, so link i's (a_i, alpha_i) move to the front of link i+1; the last
+    link's pair would join the tool and is zero for the robots built in here.
+    """
+    rows = [[0.0, 0.0, 0.0, d[0], 0.0]]
+    rows += [[alpha_deg[i - 1], a[i - 1], 0.0, d[i], 0.0] for i in range(1, len(d))]
+    if a[-1] or alpha_deg[-1]:
+        raise ValueError("last-link a/alpha must be zero to convert without a tool change")
+    return _model(name, rows, tool, limits_deg)
+
+
+def builtin_models() -> dict[str, RobotModel]:
+    """The built-in nominal models, by name."""
+    return {
+        # Seed paper Table 3 (m -> mm); the tool is Eq. 21 with a6 = 200, d7 = 100.
+        "ha06": _model(
+            "ha06",
+            [
+                [0, 0, 0, 360, 0],
+                [90, 200, 0, 0, 0],
+                [0, 560, 0, 0, 0],
+                [90, 130, 0, 620, 0],
+                [-90, 0, 0, 0, 0],
+                [90, 0, 0, 100, 0],
+            ],
+            (0.0, 200.0, 100.0),
+            [(-170, 170), (-90, 150), (-150, 150), (-180, 180), (-135, 135), (-360, 360)],
+        ),
+        # Craig, Introduction to Robotics, Fig. 3.18 (modified DH); reflector on a 120 mm arm.
+        "puma560": _model(
+            "puma560",
+            [
+                [0, 0, 0, 0, 0],
+                [-90, 0, 0, 0, 0],
+                [0, 431.8, 0, 149.09, 0],
+                [-90, 20.32, 0, 433.07, 0],
+                [90, 0, 0, 0, 0],
+                [-90, 0, 0, 0, 0],
+            ],
+            (0.0, 120.0, 80.0),
+            [(-160, 160), (-225, 45), (-45, 225), (-110, 170), (-100, 100), (-266, 266)],
+        ),
+        # Universal Robots' published nominal DH (standard convention), converted.
+        "ur5e": _from_standard_dh(
+            "ur5e",
+            [162.5, 0, 0, 133.3, 99.7, 99.6],
+            [0, -425.0, -392.2, 0, 0, 0],
+            [90, 0, 0, 90, -90, 0],
+            (0.0, 150.0, 60.0),
+            [(-360, 360)] * 6,
+        ),
+        "ur10e": _from_standard_dh(
+            "ur10e",
+            [180.7, 0, 0, 174.15, 119.85, 116.55],
+            [0, -612.7, -571.55, 0, 0, 0],
+            [90, 0, 0, 90, -90, 0],
+            (0.0, 150.0, 60.0),
+            [(-360, 360)] * 6,
+        ),
+    }
+
+
+def builtin_model(name: str) -> RobotModel:
+    models = builtin_models()
+    if name not in models:
+        raise KeyError(f"unknown robot {name!r}; built-ins are {', '.join(sorted(models))}")
+    return models[name]
+
+
+def _number(obj: dict[str, Any], key: str, where: str) -> float:
+    if key not in obj:
+        raise InputError(f"{where}.{key}", "missing field")
+    v = obj[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(f"{where}.{key}", f"must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise InputError(f"{where}.{key}", f"must be finite, got {v}")
+    return float(v)
+
+
+def numbers(v: Any, count: int, where: str) -> list[float]:
+    """Validate a list of ``count`` finite numbers."""
+    if not isinstance(v, list) or len(v) != count:
+        raise InputError(where, f"must be a list of {count} numbers, got {v!r}")
+    return [_number({"v": x}, "v", f"{where}[{i}]") for i, x in enumerate(v)]
+
+
+def model_from_dict(d: Any) -> RobotModel:
+    """Parse an ``arcpose.robot/1`` dictionary; raises :class:`InputError` naming the field."""
+    if not isinstance(d, dict):
+        raise InputError("", "a robot model must be a JSON object")
+    if d.get("format") != FORMAT:
+        raise InputError("format", f"expected {FORMAT!r}, got {d.get('format')!r}")
+    links_in = d.get("links")
+    if not isinstance(links_in, list) or not links_in:
+        raise InputError("links", "missing field or empty list")
+    rows = []
+    for i, link in enumerate(links_in):
+        if not isinstance(link, dict):
+            raise InputError(f"links[{i}]", "must be an object")
+        rows.append(
+            [
+                math.radians(_number(link, "alpha_deg", f"links[{i}]")),
+                _number(link, "a_mm", f"links[{i}]"),
+                math.radians(_number(link, "beta_deg", f"links[{i}]")) if "beta_deg" in link else 0.0,
+                _number(link, "d_mm", f"links[{i}]"),
+                math.radians(_number(link, "theta_deg", f"links[{i}]")) if "theta_deg" in link else 0.0,
+            ]
+        )
+    tool = d.get("tool")
+    if not isinstance(tool, dict):
+        raise InputError("tool", "missing field")
+    base = d.get("base", {"xyz_mm": [0, 0, 0], "rpy_deg": [0, 0, 0]})
+    if not isinstance(base, dict):
+        raise InputError("base", "must be an object")
+    xyz = numbers(base.get("xyz_mm", [0, 0, 0]), 3, "base.xyz_mm")
+    rpy = numbers(base.get("rpy_deg", [0, 0, 0]), 3, "base.rpy_deg")
+    limits = None
+    if "joint_limits_deg" in d:
+        lim = d["joint_limits_deg"]
+        if not isinstance(lim, list) or len(lim) != len(rows):
+            raise InputError("joint_limits_deg", f"must hold one [min, max] per joint ({len(rows)})")
+        pairs = [numbers(p, 2, f"joint_limits_deg[{i}]") for i, p in enumerate(lim)]
+        for i, (lo, hi) in enumerate(pairs):
+            if lo >= hi:
+                raise InputError(f"joint_limits_deg[{i}]", f"min {lo} must be below max {hi}")
+        limits = np.radians(np.array(pairs))
+    name = d.get("name", "robot")
+    if not isinstance(name, str):
+        raise InputError("name", "must be a string")
+    return RobotModel(
+        name=name,
+        links=np.array(rows),
+        tool=np.array(
+            [
+                math.radians(_number(tool, "phi_deg", "tool")),
+                _number(tool, "a_mm", "tool"),
+                _number(tool, "d_mm", "tool"),
+            ]
+        ),
+        base=np.array(xyz + list(np.radians(rpy))),
+        joint_limits=limits,
+    )
+
+
+def model_to_dict(model: RobotModel) -> dict[str, Any]:
+    """The ``arcpose.robot/1`` dictionary of a model (degrees, mm)."""
+    deg = math.degrees
+    return {
+        "format": FORMAT,
+        "name": model.name,
+        "base": {"xyz_mm": [float(v) for v in model.base[:3]], "rpy_deg": [deg(v) for v in model.base[3:]]},
+        "links": [
+            {
+                "alpha_deg": deg(r[0]),
+                "a_mm": float(r[1]),
+                "beta_deg": deg(r[2]),
+                "d_mm": float(r[3]),
+                "theta_deg": deg(r[4]),
+            }
+            for r in model.links
+        ],
+        "tool": {"phi_deg": deg(model.tool[0]), "a_mm": float(model.tool[1]), "d_mm": float(model.tool[2])},
+        "joint_limits_deg": [[deg(lo), deg(hi)] for lo, hi in model.limits],
+    }
+
+
+def check_joints(model: RobotModel, q: Array, where: str = "joints") -> None:
+    """Raise :class:`InputError` if any joint vector (rad) is non-finite or outside the limits."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if q.shape[-1] != model.n_joints:
+        raise InputError(where, f"expected {model.n_joints} joint angles, got {q.shape[-1]}")
+    bad = ~np.isfinite(q)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise InputError(f"{where}[{i}][{j}]", f"joint angle is {q[i, j]}")
+    lim = model.limits
+    out = (q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9)
+    if out.any():
+        i, j = np.argwhere(out)[0]
+        raise InputError(
+            f"{where}[{i}][{j}]",
+            f"joint {j + 1} at {math.degrees(q[i, j]):.3f} deg is outside its limits "
+            f"[{math.degrees(lim[j, 0]):.1f}, {math.degrees(lim[j, 1]):.1f}] deg",
+        )
