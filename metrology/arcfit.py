@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from metrology.frames import Array, exp_so3, orthonormalize, skew
+from metrology.frames import Array
 
 METHODS = ("ml", "paper")
 
@@ -73,80 +73,115 @@ def _quality(points: Array, dq: Array, centre: Array, rotation: Array, radius: A
     return plane, circle, steps
 
 
-def _linear_start(points: Array, dq: Array) -> tuple[Array, Array, Array]:
-    """Exact least squares of p = C + A cos(dq) + B sin(dq), then the nearest circle."""
-    design = np.stack([np.ones_like(dq), np.cos(dq), np.sin(dq)], axis=-1)  # (B, m, 3)
-    coef = np.linalg.solve(
-        np.einsum("bki,bkj->bij", design, design), np.einsum("bki,bkj->bij", design, points)
-    )
-    c, a, b = coef[:, 0], coef[:, 1], coef[:, 2]
-    r0 = 0.5 * (np.linalg.norm(a, axis=-1) + np.linalg.norm(b, axis=-1))
-    # [a, b, a x b / r0] ~ r [u, v, n]; its polar factor is the nearest rotation.
-    rot = orthonormalize(np.stack([a, b, np.cross(a, b) / r0[:, None]], axis=-1))
-    radius = 0.5 * (np.einsum("bi,bi->b", rot[..., 0], a) + np.einsum("bi,bi->b", rot[..., 1], b))
-    return c + radius[:, None] * rot[..., 0], rot, radius
+def _inv3_sym(a: Array) -> Array:
+    """Inverses of symmetric (B, 3, 3) matrices by the adjugate."""
+    a00, a01, a02 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2]
+    a11, a12, a22 = a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    out = np.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], axis=-1).reshape(-1, 3, 3)
+    return out / det[:, None, None]
 
 
-def _model(position: Array, rotation: Array, radius: Array, dq: Array) -> tuple[Array, Array]:
-    local = np.stack([np.cos(dq) - 1.0, np.sin(dq), np.zeros_like(dq)], axis=-1)  # (B, m, 3)
-    rc = np.einsum("bij,bkj->bki", rotation, local)  # R c_k
-    return position[:, None, :] + radius[:, None, None] * rc, rc
+def _circle_basis(dq: Array) -> tuple[Array, Array]:
+    """(cos dq - 1, sin dq), the first accurate for small steps too."""
+    return -2.0 * np.sin(0.5 * dq) ** 2, np.sin(dq)
 
 
-def _jacobian(rc: Array, radius: Array) -> Array:
-    """d model / d(P, rotation about {S} axes, r), shape (B, m, 3, 7)."""
-    b, m, _ = rc.shape
-    jac = np.empty((b, m, 3, 7))
-    jac[..., :3] = np.eye(3)
-    jac[..., 3:6] = -skew(radius[:, None, None] * rc)
-    jac[..., 6] = rc
-    return jac
+def _ml_solve(points: Array, dq: Array) -> tuple[Array, Array, Array]:
+    """The exact maximum-likelihood arc for known angles, in closed form: (P, R, r).
+
+    The model p_k = P + a cx_k + b cy_k, with (cx, cy) = (cos dq_k - 1, sin dq_k) and
+    (a; b) = r W, W's rows orthonormal (the x and y axes of R), is linear in (P, a, b).
+    Minimising over P gives P = mean(p) - a mean(cx) - b mean(cy) and leaves, with centred
+    (cx~, cy~) and their 2x2 scatter S,
+
+        sum |p~_k - a cx~_k - b cy~_k|^2 = const - 2 r <W, M> + r^2 tr(W^T S W),
+
+    where M = [sum cx~_k p_k; sum cy~_k p_k] (2x3). As W W^T = I, tr(W^T S W) = tr S, so this is
+    an orthogonal Procrustes problem: W is the polar factor of M and r = (s1 + s2) / tr S with
+    s1, s2 the singular values of M. The optimum is global, and unique when M has rank 2, so no
+    iteration is needed: Levenberg-Marquardt from the linear solve converges to the same point.
+    """
+    cx, cy = _circle_basis(dq)
+    cx = cx - cx.mean(1, keepdims=True)
+    cy = cy - cy.mean(1, keepdims=True)
+    ref = points[:, 0, :]
+    rel = points - ref[:, None, :]  # relative to the first point, for conditioning
+    m0 = np.einsum("bk,bki->bi", cx, rel)  # rows of M
+    m1 = np.einsum("bk,bki->bi", cy, rel)
+    # Polar factor W = (M M^T)^(-1/2) M, from sqrt(A) = (A + sqrt(det A) I) / t of a 2x2 SPD A,
+    # t = sqrt(tr A + 2 sqrt(det A)) = s1 + s2.
+    p00 = np.einsum("bi,bi->b", m0, m0)
+    p01 = np.einsum("bi,bi->b", m0, m1)
+    p11 = np.einsum("bi,bi->b", m1, m1)
+    sdet = np.sqrt(np.maximum(p00 * p11 - p01 * p01, 0.0))
+    t = np.sqrt(p00 + p11 + 2.0 * sdet)
+    q00, q11 = p00 + sdet, p11 + sdet
+    f = (t / (q00 * q11 - p01 * p01))[:, None]
+    u = f * (q11[:, None] * m0 - p01[:, None] * m1)
+    v = f * (q00[:, None] * m1 - p01[:, None] * m0)
+    radius = t / (np.einsum("bk,bk->b", cx, cx) + np.einsum("bk,bk->b", cy, cy))
+    cx0, cy0 = _circle_basis(dq)
+    mx, my = cx0.mean(1), cy0.mean(1)
+    position = ref + rel.mean(1) - radius[:, None] * (mx[:, None] * u + my[:, None] * v)
+    return position, np.stack([u, v, np.cross(u, v)], axis=-1), radius
 
 
-def _fit_ml(points: Array, dq: Array, sigma: float | None, max_iter: int = 20) -> ArcFits:
+def _pose_cov_unit(dq: Array, rotation: Array, radius: Array) -> Array:
+    """The 6x6 pose covariance for unit noise, marginal over r, from the structure of J^T J.
+
+    In {E}'s own axes the point Jacobian is L_k = [I, -[r c_k]x, c_k] with c_k = (cos dq_k - 1,
+    sin dq_k, 0), and the rotation-radius block of J^T J vanishes (c_k x c_k = 0). Eliminating r
+    leaves two independent 3x3 blocks: in-plane (x, y, rotation about z) and out-of-plane
+    (z, rotation about x, y). Rotated to {S} as blockdiag(R, R) C blockdiag(R, R)^T.
+    """
+    bsz, m = dq.shape
+    cx, cy = _circle_basis(dq)
+    sx, sy = cx.sum(1), cy.sum(1)
+    sxx, sxy, syy = (cx * cx).sum(1), (cx * cy).sum(1), (cy * cy).sum(1)
+    tt = sxx + syy
+    r = radius
+    ina = np.empty((bsz, 3, 3))  # (Px, Py, theta_z)
+    ina[:, 0, 0] = m - sx * sx / tt
+    ina[:, 0, 1] = ina[:, 1, 0] = -sx * sy / tt
+    ina[:, 1, 1] = m - sy * sy / tt
+    ina[:, 0, 2] = ina[:, 2, 0] = -r * sy
+    ina[:, 1, 2] = ina[:, 2, 1] = r * sx
+    ina[:, 2, 2] = r * r * tt
+    out = np.empty((bsz, 3, 3))  # (Pz, theta_x, theta_y)
+    out[:, 0, 0] = m
+    out[:, 0, 1] = out[:, 1, 0] = r * sy
+    out[:, 0, 2] = out[:, 2, 0] = -r * sx
+    out[:, 1, 1] = r * r * syy
+    out[:, 1, 2] = out[:, 2, 1] = -r * r * sxy
+    out[:, 2, 2] = r * r * sxx
+    ci, co = _inv3_sym(ina), _inv3_sym(out)
+    local = np.zeros((bsz, 6, 6))
+    pi, po = [0, 1, 5], [2, 3, 4]
+    local[:, np.array(pi)[:, None], np.array(pi)[None, :]] = ci
+    local[:, np.array(po)[:, None], np.array(po)[None, :]] = co
+    rb = np.zeros((bsz, 6, 6))
+    rb[:, :3, :3] = rotation
+    rb[:, 3:, 3:] = rotation
+    return rb @ local @ np.swapaxes(rb, 1, 2)
+
+
+def _fit_ml(points: Array, dq: Array, sigma: float | None) -> ArcFits:
     bsz, m, _ = points.shape
-    position, rotation, radius = _linear_start(points, dq)
-    lam = np.full(bsz, 1e-9)
-    model, rc = _model(position, rotation, radius, dq)
-    res = points - model
+    position, rotation, radius = _ml_solve(points, dq)
+    centre = position - radius[:, None] * rotation[..., 0]
+    rc = radius[:, None, None] * np.stack([np.cos(dq), np.sin(dq)], axis=-1)  # (B, m, 2)
+    res = points - centre[:, None, :] - np.einsum("bkj,bij->bki", rc, rotation[..., :2])
     ssr = np.einsum("bki,bki->b", res, res)
-    active = np.ones(bsz, dtype=bool)
-    for _ in range(max_iter):
-        idx = np.nonzero(active)[0]
-        if idx.size == 0:
-            break
-        jac = _jacobian(rc[idx], radius[idx]).reshape(idx.size, 3 * m, 7)
-        jtj = np.einsum("bki,bkj->bij", jac, jac)
-        jtr = np.einsum("bki,bk->bi", jac, res[idx].reshape(idx.size, 3 * m))
-        damp = jtj + (lam[idx, None, None] * np.eye(7)) * np.diagonal(jtj, axis1=1, axis2=2)[:, None, :]
-        step = np.linalg.solve(damp, jtr[..., None])[..., 0]
-        new_pos = position[idx] + step[:, :3]
-        new_rot = exp_so3(step[:, 3:6]) @ rotation[idx]
-        new_rad = radius[idx] + step[:, 6]
-        new_model, new_rc = _model(new_pos, new_rot, new_rad, dq[idx])
-        new_res = points[idx] - new_model
-        new_ssr = np.einsum("bki,bki->b", new_res, new_res)
-        better = new_ssr <= ssr[idx] * (1.0 + 1e-12) + 1e-24
-        good = idx[better]
-        position[good], rotation[good], radius[good] = new_pos[better], new_rot[better], new_rad[better]
-        model[good], rc[good], res[good], ssr[good] = (
-            new_model[better],
-            new_rc[better],
-            new_res[better],
-            new_ssr[better],
-        )
-        lam[good] = np.maximum(lam[good] / 10.0, 1e-12)
-        lam[idx[~better]] *= 100.0
-        size = np.abs(step[:, :3]).max(axis=1) + np.abs(step[:, 3:6]).max(axis=1) * np.abs(new_rad)
-        done = better & (size < 1e-10 * (1.0 + np.abs(new_rad)))
-        active[idx[done]] = False
-        active[idx[lam[idx] > 1e6]] = False
-    jac = _jacobian(rc, radius).reshape(bsz, 3 * m, 7)
-    inv = np.linalg.inv(np.einsum("bki,bkj->bij", jac, jac))
-    cov_unit = inv[:, :6, :6]
+    cov_unit = _pose_cov_unit(dq, rotation, radius)
     dof = 3 * m - 7
     sig = np.sqrt(ssr / dof) if sigma is None else np.full(bsz, float(sigma))
-    centre = position - radius[:, None] * rotation[..., 0]
     plane, circle, steps = _quality(points, dq, centre, rotation, radius)
     return ArcFits(
         method="ml",

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from metrology.frames import Array, invert, kabsch, log_so3, matrix_rpy
+from metrology.frames import Array, kabsch, log_so3, matrix_rpy
 from metrology.kinematics import forward_vector, pose_jacobian
 from metrology.robot import RobotModel, parameter_is_angle, parameter_names
 
@@ -58,7 +58,7 @@ class Identification:
     model: RobotModel
     names: list[str]
     index: Array
-    nominal_values: Array
+    nominal_values: Array  # the given model's values; the base is the registered one
     values: Array
     sigma: Array
     covariance: Array
@@ -184,6 +184,7 @@ def identify(
     """
     n = nominal.n_joints
     p = nominal.with_base(register_base(nominal, data)).vector()
+    p0 = p.copy()
     white = _whiteners(data.covariance) if isinstance(data, PoseSet) else None
     r, jac = _residuals(p, n, data, white)
     idx, dropped = select_identifiable(jac, n, candidate_mask(nominal), rank_tol)
@@ -191,7 +192,8 @@ def identify(
     cost = r @ r
     lam = 1e-6
     it = 0
-    for it in range(1, max_iter + 1):
+    while it < max_iter:
+        it += 1
         js = jac[:, idx] * scale
         a = js.T @ js
         g = js.T @ r
@@ -201,7 +203,7 @@ def identify(
         r_t, jac_t = _residuals(trial, n, data, white)
         cost_t = r_t @ r_t
         if cost_t <= cost:
-            done = cost - cost_t <= 1e-12 * max(cost, 1.0) and lam < 1e-3
+            done = cost - cost_t <= 1e-10 * max(cost, 1.0)
             p, r, jac, cost = trial, r_t, jac_t, cost_t
             lam = max(lam / 10.0, 1e-12)
             if done or np.max(np.abs(step / scale)) < 1e-12:
@@ -223,7 +225,7 @@ def identify(
         model=nominal.with_vector(p),
         names=[names[k] for k in idx],
         index=idx,
-        nominal_values=nominal.vector()[idx],
+        nominal_values=p0[idx],
         values=p[idx],
         sigma=np.sqrt(np.diag(cov)),
         covariance=cov,
@@ -258,8 +260,3 @@ def predicted_position_rms(result: Identification, joints: Array) -> Array:
     _, jac = pose_jacobian(result.model.vector(), result.model.n_joints, joints)
     jp = jac[:, :3, result.index]
     return np.sqrt(np.einsum("nij,jk,nik->n", jp, result.covariance, jp))
-
-
-def relative_pose(model: RobotModel, joints: Array, poses: Array) -> Array:
-    """Model pose errors as transforms ``T_model^-1 T_measured``, (N, 4, 4)."""
-    return invert(forward_vector(model.vector(), model.n_joints, joints)) @ poses
