@@ -168,22 +168,26 @@ def builtin_model(name: str) -> RobotModel:
     return models[name]
 
 
+def number(v: Any, where: str) -> float:
+    """Validate one finite number."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(where, f"must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise InputError(where, f"must be finite, got {v}")
+    return float(v)
+
+
 def _number(obj: dict[str, Any], key: str, where: str) -> float:
     if key not in obj:
         raise InputError(f"{where}.{key}", "missing field")
-    v = obj[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputError(f"{where}.{key}", f"must be a number, got {v!r}")
-    if not math.isfinite(v):
-        raise InputError(f"{where}.{key}", f"must be finite, got {v}")
-    return float(v)
+    return number(obj[key], f"{where}.{key}")
 
 
 def numbers(v: Any, count: int, where: str) -> list[float]:
     """Validate a list of ``count`` finite numbers."""
     if not isinstance(v, list) or len(v) != count:
         raise InputError(where, f"must be a list of {count} numbers, got {v!r}")
-    return [_number({"v": x}, "v", f"{where}[{i}]") for i, x in enumerate(v)]
+    return [number(x, f"{where}[{i}]") for i, x in enumerate(v)]
 
 
 def model_from_dict(d: Any) -> RobotModel:

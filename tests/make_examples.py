@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 import simdata
 
 OUT = Path(__file__).resolve().parents[1] / "service" / "examples"
