@@ -8,8 +8,10 @@ Two estimators share one result type:
       p_k = P + r R [cos(dq_k) - 1, sin(dq_k), 0]^T,   dq_k = q_k - q_1
 
   so P is the fitted first point, R's x axis points from the centre to it and R's z axis is the
-  joint axis (right-hand rule with increasing q). Started from an exact linear solve and refined
-  by Gauss-Newton with a Levenberg-Marquardt safeguard.
+  joint axis (right-hand rule with increasing q). The model is linear in (P, r x_E, r y_E), so the
+  optimum is found exactly, without iterating: eliminating P leaves an orthogonal Procrustes
+  problem (see :func:`_ml_solve`). The pose covariance comes from the block structure of J^T J.
+  Degenerate sweeps (a joint that does not move, points that span no plane) come out as NaN.
 - ``"paper"``: the seed paper's closed form (sec. 2.1-2.3), with the printed typos corrected.
 
 Everything is batched over sweeps with the same number of points; units are mm and rad.
@@ -108,9 +110,9 @@ def _ml_solve(points: Array, dq: Array) -> tuple[Array, Array, Array]:
     s1, s2 the singular values of M. The optimum is global, and unique when M has rank 2, so no
     iteration is needed: Levenberg-Marquardt from the linear solve converges to the same point.
     """
-    cx, cy = _circle_basis(dq)
-    cx = cx - cx.mean(1, keepdims=True)
-    cy = cy - cy.mean(1, keepdims=True)
+    cx0, cy0 = _circle_basis(dq)
+    mx, my = cx0.mean(1), cy0.mean(1)
+    cx, cy = cx0 - mx[:, None], cy0 - my[:, None]
     ref = points[:, 0, :]
     rel = points - ref[:, None, :]  # relative to the first point, for conditioning
     m0 = np.einsum("bk,bki->bi", cx, rel)  # rows of M
@@ -120,15 +122,18 @@ def _ml_solve(points: Array, dq: Array) -> tuple[Array, Array, Array]:
     p00 = np.einsum("bi,bi->b", m0, m0)
     p01 = np.einsum("bi,bi->b", m0, m1)
     p11 = np.einsum("bi,bi->b", m1, m1)
-    sdet = np.sqrt(np.maximum(p00 * p11 - p01 * p01, 0.0))
+    scatter = np.einsum("bk,bk->b", cx, cx) + np.einsum("bk,bk->b", cy, cy)
+    det = p00 * p11 - p01 * p01
+    # Degenerate sweeps (the joint does not move, or the points span no plane) come out NaN.
+    bad = ~(scatter > 1e-24) | ~(det > 1e-14 * (p00 + p11) ** 2)
+    det = np.where(bad, np.nan, det)
+    sdet = np.sqrt(det)
     t = np.sqrt(p00 + p11 + 2.0 * sdet)
     q00, q11 = p00 + sdet, p11 + sdet
     f = (t / (q00 * q11 - p01 * p01))[:, None]
     u = f * (q11[:, None] * m0 - p01[:, None] * m1)
     v = f * (q00[:, None] * m1 - p01[:, None] * m0)
-    radius = t / (np.einsum("bk,bk->b", cx, cx) + np.einsum("bk,bk->b", cy, cy))
-    cx0, cy0 = _circle_basis(dq)
-    mx, my = cx0.mean(1), cy0.mean(1)
+    radius = t / scatter
     position = ref + rel.mean(1) - radius[:, None] * (mx[:, None] * u + my[:, None] * v)
     return position, np.stack([u, v, np.cross(u, v)], axis=-1), radius
 
@@ -174,10 +179,16 @@ def _pose_cov_unit(dq: Array, rotation: Array, radius: Array) -> Array:
 
 def _fit_ml(points: Array, dq: Array, sigma: float | None) -> ArcFits:
     bsz, m, _ = points.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _fit_ml_checked(points, dq, sigma)
+
+
+def _fit_ml_checked(points: Array, dq: Array, sigma: float | None) -> ArcFits:
+    bsz, m, _ = points.shape
     position, rotation, radius = _ml_solve(points, dq)
     centre = position - radius[:, None] * rotation[..., 0]
-    rc = radius[:, None, None] * np.stack([np.cos(dq), np.sin(dq)], axis=-1)  # (B, m, 2)
-    res = points - centre[:, None, :] - np.einsum("bkj,bij->bki", rc, rotation[..., :2])
+    rc = radius[:, None, None] * np.stack(_circle_basis(dq), axis=-1)  # (B, m, 2)
+    res = points - position[:, None, :] - np.einsum("bkj,bij->bki", rc, rotation[..., :2])
     ssr = np.einsum("bki,bki->b", res, res)
     cov_unit = _pose_cov_unit(dq, rotation, radius)
     dof = 3 * m - 7
