@@ -121,10 +121,10 @@ class Calibration:
     mode: str
 
 
-def point_set(sweeps: list[Sweep], sigma: float) -> PointSet:
-    return PointSet(
-        np.concatenate([s.joints for s in sweeps]), np.concatenate([s.xyz for s in sweeps]), sigma
-    )
+def point_set(sweeps: list[Sweep], sigma: float, joint_sigma: float = 0.0) -> PointSet:
+    """All points of ``sweeps`` as one set (mm; ``joint_sigma`` rad of read-back noise)."""
+    joints = np.concatenate([s.joints for s in sweeps])
+    return PointSet(joints, np.concatenate([s.xyz for s in sweeps]), sigma, joint_sigma)
 
 
 def statistics(model: RobotModel, fits: PoseFits) -> dict[str, Any]:
@@ -138,12 +138,14 @@ def calibrate(
     mode: str = DEFAULT_MODE,
     sigma: float | None = None,
     tolerances: SweepTolerances | None = None,
+    joint_sigma: float = 0.0,
 ) -> Calibration:
     """Identify ``nominal``'s parameters from ``sweeps``; validate on ``validation`` if given.
 
     ``mode``: ``"points"`` fits the model straight to every measured point (the default: it
     measures more accurate, see bench/uncertainty.py); ``"poses"`` to the fitted {E} poses,
-    weighted by their covariances. ``sigma`` (mm) fixes the point noise instead of pooling it.
+    weighted by their covariances. ``sigma`` (mm) fixes the point noise instead of pooling it;
+    ``joint_sigma`` (rad) is the read-back noise of the joint angles (raw-point mode weighs it).
     """
     if mode not in ("points", "poses"):
         raise ValueError(f"unknown identification mode {mode!r}")
@@ -158,8 +160,8 @@ def calibrate(
     fits = fit_sweeps(sweeps, "ml", sigma, tolerances)
     vfits = fit_sweeps(validation, "ml", sigma, tolerances, "validation") if validation else None
     s = fits.pooled_sigma() if sigma is None else sigma
-    pose_data = PoseSet(fits.joints, fits.poses, fits.covariance(s))
-    data = pose_data if mode == "poses" else point_set(sweeps, s)
+    pose_data = PoseSet(fits.joints, fits.poses, fits.covariance(s), joint_sigma)
+    data = pose_data if mode == "poses" else point_set(sweeps, s, joint_sigma)
     result = identify(nominal, data)
     before = fit_base_only(nominal, pose_data)
     stats: dict[str, Any] = {

@@ -33,15 +33,22 @@ class PoseSet:
     joints: Array
     poses: Array
     covariance: Array
+    joint_sigma: float = 0.0  # rad, read-back noise of the configuration's joints
 
 
 @dataclass(frozen=True)
 class PointSet:
-    """Raw sweep points: joints (M, n) rad for each point, positions (M, 3) mm, noise sigma mm."""
+    """Raw sweep points: joints (M, n) rad for each point, positions (M, 3) mm, noise sigma mm.
+
+    ``joint_sigma`` (rad) is the noise of the read-back joint angles; when above zero each point
+    is weighted by ``sigma^2 I + joint_sigma^2 Jq Jq^T`` (errors in variables, linearised; poses
+    likewise add ``joint_sigma^2 Jq Jq^T`` to their covariance).
+    """
 
     joints: Array
     xyz: Array
     sigma: float
+    joint_sigma: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -90,16 +97,33 @@ def _pose_residuals(p: Array, n: int, data: PoseSet, white: Array) -> tuple[Arra
     return rw, jw
 
 
-def _point_residuals(p: Array, n: int, data: PointSet) -> tuple[Array, Array]:
+def _point_residuals(p: Array, n: int, data: PointSet, white: Array | None) -> tuple[Array, Array]:
     t, jac = pose_jacobian(p, n, data.joints)
-    r = (data.xyz - t[:, :3, 3]) / data.sigma
-    return r.ravel(), (jac[:, :3, :] / data.sigma).reshape(-1, len(p))
+    r = data.xyz - t[:, :3, 3]
+    if white is None:
+        return (r / data.sigma).ravel(), (jac[:, :3, :] / data.sigma).reshape(-1, len(p))
+    rw = np.einsum("nij,nj->ni", white, r).ravel()
+    return rw, np.einsum("nij,njk->nik", white, jac[:, :3, :]).reshape(-1, len(p))
 
 
 def _residuals(p: Array, n: int, data: PoseSet | PointSet, white: Array | None) -> tuple[Array, Array]:
     if isinstance(data, PoseSet):
         return _pose_residuals(p, n, data, white)
-    return _point_residuals(p, n, data)
+    return _point_residuals(p, n, data, white)
+
+
+def _whitening(p: Array, n: int, data: PoseSet | PointSet) -> Array | None:
+    """Per-observation inverse Cholesky factors, or None for plain isotropic point noise."""
+    if isinstance(data, PoseSet) and data.joint_sigma <= 0:
+        return _whiteners(data.covariance)
+    if isinstance(data, PointSet) and data.joint_sigma <= 0:
+        return None
+    _, jac = pose_jacobian(p, n, data.joints)
+    rows = 6 if isinstance(data, PoseSet) else 3
+    jq = jac[:, :rows, [6 + 5 * i + 4 for i in range(n)]]  # d pose / d q_i = the theta_i columns
+    eiv = data.joint_sigma**2 * np.einsum("nij,nkj->nik", jq, jq)
+    base = data.covariance if isinstance(data, PoseSet) else data.sigma**2 * np.eye(3)
+    return _whiteners(base + eiv)
 
 
 def _features(t: Array, arm_mm: float = 100.0) -> Array:
@@ -185,7 +209,7 @@ def identify(
     n = nominal.n_joints
     p = nominal.with_base(register_base(nominal, data)).vector()
     p0 = p.copy()
-    white = _whiteners(data.covariance) if isinstance(data, PoseSet) else None
+    white = _whitening(p, n, data)
     r, jac = _residuals(p, n, data, white)
     idx, dropped = select_identifiable(jac, n, candidate_mask(nominal), rank_tol)
     scale = _column_scale(n)[idx]
@@ -243,7 +267,7 @@ def fit_base_only(nominal: RobotModel, data: PoseSet | PointSet, max_iter: int =
     """The nominal model with only its base fitted: the 'before calibration' model."""
     n = nominal.n_joints
     p = nominal.with_base(register_base(nominal, data)).vector()
-    white = _whiteners(data.covariance) if isinstance(data, PoseSet) else None
+    white = _whitening(p, n, data)
     idx = np.arange(6)
     scale = _column_scale(n)[idx]
     for _ in range(max_iter):

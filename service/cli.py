@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +19,7 @@ import numpy as np
 from metrology.calibration import DEFAULT_MODE, calibrate, fit_sweeps
 from metrology.errors import InputError
 from metrology.robot import check_joints
-from service import formats
+from service import formats, tables
 from service.formats import FileInputError, load
 
 EXIT_INPUT = 2
@@ -61,42 +62,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def _stats_table(stats: dict[str, Any]) -> str:
-    sets = [k for k in ("calibration", "validation") if k in stats]
-    head = "".join(f"{k + ' (n=' + str(stats[k]['before']['n']) + ')':>26}" for k in sets)
-    sub = "".join(f"{'before':>13}{'after':>13}" for _ in sets)
-    rows = [f"{'':24}{head}", f"{'':24}{sub}"]
-
-    def line(label: str, get) -> str:
-        cells = "".join(f"{get(stats[k]['before']):13.5f}{get(stats[k]['after']):13.5f}" for k in sets)
-        return f"{label:24}{cells}"
-
-    for q in ("mean", "std", "max"):
-        rows.append(line(f"position {q} [mm]", lambda s, q=q: s["position_mm"][q]))
-    for ax in "xyz":
-        for q in ("mean", "std", "max"):
-            rows.append(line(f"euler {ax} {q} [deg]", lambda s, ax=ax, q=q: s["euler_deg"][ax][q]))
-    for q in ("mean", "max"):
-        rows.append(line(f"angle {q} [deg]", lambda s, q=q: s["angle_deg"][q]))
-    return "\n".join(rows)
-
-
-def _param_table(report: dict[str, Any]) -> str:
-    rows = [f"{'parameter':14}{'unit':>5}{'nominal':>14}{'calibrated':>14}{'change':>12}{'sigma':>11}"]
-    for p in report["parameters"]:
-        rows.append(
-            f"{p['name']:14}{p['unit']:>5}{p['nominal']:14.5f}{p['calibrated']:14.5f}"
-            f"{p['calibrated'] - p['nominal']:+12.5f}{p['sigma']:11.5f}"
-        )
-    return "\n".join(rows)
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     model = formats.robot_from_arg(args.robot)
     _, sweeps = _sweeps(args.sweeps)
     validation = _sweeps(args.validate)[1] if args.validate else None
     try:
-        cal = calibrate(model, sweeps, validation, mode=args.mode, sigma=args.sigma)
+        cal = calibrate(
+            model,
+            sweeps,
+            validation,
+            mode=args.mode,
+            sigma=args.sigma,
+            joint_sigma=math.radians(args.joint_noise),
+        )
     except InputError as exc:
         path = args.validate if exc.where.startswith("validation") else args.sweeps
         where = exc.where.replace("validation", "sweeps", 1)
@@ -114,10 +92,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     )
     print("dropped: " + "; ".join(f"{d.name} ({d.reason})" for d in res.dropped))
     print()
-    print(_stats_table(cal.statistics))
+    print(tables.statistics_table(cal.statistics))
     if args.verbose:
         print()
-        print(_param_table(report))
+        print(tables.parameter_table(report))
     if args.output:
         formats.write_json(args.output, formats.calibrated_model_dict(cal))
         print(f"\nwrote calibrated model {args.output}")
@@ -132,6 +110,88 @@ def cmd_predict(args: argparse.Namespace) -> int:
     q = load(args.joints, formats.joints_from_dict)
     _in_file(args.joints, check_joints, model, q, "joints_deg")
     _emit(formats.predicted_poses_to_dict(model, q), args.output)
+    return 0
+
+
+def _demo_options(args: argparse.Namespace):
+    from service.demo import DemoOptions, parse_noise, parse_sweep
+
+    try:
+        points, step = parse_sweep(args.sweep)
+        noise = parse_noise(args.noise) if args.noise else DemoOptions.noise_mm
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if args.configs < 8:
+        raise UsageError("--configs must be at least 8")
+    return DemoOptions(
+        robot=args.robot,
+        seed=args.seed,
+        configs=args.configs,
+        validation=args.configs if args.validation is None else args.validation,
+        points=points,
+        step_deg=step,
+        noise_mm=noise,
+        out=Path(args.out),
+        progress=not args.no_progress,
+    )
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from service.demo import demo
+
+    opts = _demo_options(args)
+    return demo(opts, formats.robot_from_arg(args.robot))
+
+
+def _tracker_at(text: str) -> tuple[float, float, float]:
+    try:
+        xyz = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        xyz = ()
+    if len(xyz) != 3 or not all(np.isfinite(xyz)):
+        raise UsageError(f"--tracker-at must be X,Y,Z in mm (robot base frame), got {text!r}")
+    return xyz  # type: ignore[return-value]
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from service.demo import parse_sweep
+    from service.sequencer.plan import AutoPlan, SweepPlan, auto_configurations
+
+    model = formats.robot_from_arg(args.robot)
+    try:
+        points, step = parse_sweep(args.sweep)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    at = _tracker_at(args.tracker_at)
+    auto = AutoPlan(
+        count=args.count,
+        validation_count=0,
+        pool=max(args.pool, args.count),
+        index=args.index,
+        seed=args.seed,
+        tracker_at_mm=at,
+        half_angle_deg=args.half_angle,
+    )
+    try:
+        configs, _, rep = auto_configurations(
+            model, auto, SweepPlan(points=points, step_deg=step).spec(), at, None, args.speed
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    formats.write_json(args.output, formats.joints_to_dict(configs))
+    print(
+        f"planned {len(configs)} configurations for {model.name}, sweeps of {points} x {step:g} deg, "
+        f"tracker at {at} mm"
+    )
+    print(
+        f"observability {rep['index']}: {rep['index_planned']:.4f} planned vs "
+        f"{rep['index_random_mean']:.4f} for random sets (x{rep['index_planned'] / rep['index_random_mean']:.2f})"
+    )
+    print(
+        f"motion time: {rep['motion_time_planned_s']:.0f} s planned order vs "
+        f"{rep['motion_time_random_order_mean_s']:.0f} s random order at {args.speed:g} deg/s"
+    )
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -173,6 +233,13 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"identify from raw points or from fitted poses (default {DEFAULT_MODE})",
     )
     c.add_argument("--sigma", type=float, help="point noise per axis in mm (default: pooled from residuals)")
+    c.add_argument(
+        "--joint-noise",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="read-back noise of the joint angles, deg (default 0); weighs the points for it",
+    )
     c.add_argument("-v", "--verbose", action="store_true", help="also print every parameter")
     c.set_defaults(func=cmd_calibrate)
 
@@ -181,6 +248,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("joints", help="joints file (arcpose.joints/1)")
     r.add_argument("-o", "--output", help="poses file to write (default: standard output)")
     r.set_defaults(func=cmd_predict)
+
+    d = sub.add_parser("demo", help="run a whole calibration on a simulated cell (the main job)")
+    d.add_argument(
+        "--robot", default="ha06", help="built-in robot name or arcpose.robot/1 file (default ha06)"
+    )
+    d.add_argument("--seed", type=int, default=0, help="seed of the simulated errors, noise and plan")
+    d.add_argument("--configs", type=int, default=56, help="planned calibration configurations (default 56)")
+    d.add_argument("--validation", type=int, help="random validation configurations (default: as --configs)")
+    d.add_argument("--sweep", default="6x20", help="points x step in deg (default 6x20)")
+    d.add_argument("--noise", help="tracker noise: MM or MM+MM_PER_M (default 0.005+0.0025)")
+    d.add_argument("--out", default="arcpose-demo", help="report folder (default arcpose-demo)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.set_defaults(func=cmd_demo)
+
+    pl = sub.add_parser("plan", help="plan calibration configurations for a real cell (arcpose.joints/1)")
+    pl.add_argument("--robot", required=True, help="built-in robot name or arcpose.robot/1 file")
+    pl.add_argument("--count", type=int, default=56, help="configurations to plan (default 56)")
+    pl.add_argument("--tracker-at", required=True, help="tracker position X,Y,Z in the robot base frame, mm")
+    pl.add_argument("-o", "--output", required=True, help="joints file to write")
+    pl.add_argument("--sweep", default="6x20", help="points x step in deg (default 6x20)")
+    pl.add_argument(
+        "--index", choices=("O1", "O3", "O4"), default="O1", help="observability index (default O1)"
+    )
+    pl.add_argument("--pool", type=int, default=600, help="random candidates to choose from (default 600)")
+    pl.add_argument("--half-angle", type=float, default=30.0, help="reflector acceptance half-angle, deg")
+    pl.add_argument("--speed", type=float, default=30.0, help="joint speed for the motion-time order, deg/s")
+    pl.add_argument("--seed", type=int, default=0, help="seed of the candidate pool")
+    pl.set_defaults(func=cmd_plan)
 
     e = sub.add_parser("example", help="write the shipped example files (simulated HA-06 sweeps)")
     e.add_argument("-o", "--out", default="arcpose-example", help="folder to write (default arcpose-example)")
@@ -192,6 +287,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "sigma", None) is not None and not (np.isfinite(args.sigma) and args.sigma > 0):
         print("arcpose: error: --sigma must be a positive number of mm", file=sys.stderr)
+        return EXIT_INPUT
+    if not (np.isfinite(getattr(args, "joint_noise", 0.0)) and getattr(args, "joint_noise", 0.0) >= 0):
+        print("arcpose: error: --joint-noise must be a non-negative number of degrees", file=sys.stderr)
         return EXIT_INPUT
     try:
         return args.func(args)

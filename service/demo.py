@@ -1,0 +1,262 @@
+"""``arcpose demo``: the whole job end to end on a simulated cell.
+
+A seeded sim robot with geometric errors and a sim tracker 2-3 m away; planned calibration
+configurations and random validation ones; every sweep measured through the sequencer; then
+identification, Table-4 statistics, identified against true errors, and a report folder.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from metrology.calibration import Calibration
+from metrology.robot import RobotModel, model_to_dict
+from service import formats, tables
+from service.plots import error_plots
+from service.sequencer.engine import Engine, JobState, RunResult
+from service.sequencer.plan import AutoPlan, Plan, SweepPlan, resolve
+from service.sequencer.sinks import FanoutSink, JsonLinesSink
+from sim.cell import SimCell, make_sim_cell
+
+DEVICE_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    robot: str = "ha06"
+    seed: int = 0
+    configs: int = 56
+    validation: int = 56
+    points: int = 6
+    step_deg: float = 20.0
+    noise_mm: float | tuple[float, float] = (0.005, 0.0025)
+    out: Path = Path("arcpose-demo")
+    progress: bool = True
+
+
+@dataclass
+class DemoResult:
+    run: RunResult
+    cell: SimCell
+    report: dict[str, Any]
+    files: list[Path]
+    elapsed_s: float
+
+
+def parse_sweep(text: str) -> tuple[int, float]:
+    """``"6x20"`` -> (6 points, 20 deg)."""
+    try:
+        n, step = text.lower().split("x")
+        points, step_deg = int(n), float(step)
+    except ValueError:
+        raise ValueError(f"--sweep must look like 6x20 (points x step in deg), got {text!r}") from None
+    if points < 3 or not (0 < step_deg <= 120) or points * step_deg >= 360 + step_deg:
+        raise ValueError(f"--sweep {text}: need at least 3 points, a step in (0, 120] deg, under a full turn")
+    return points, step_deg
+
+
+def parse_noise(text: str) -> float | tuple[float, float]:
+    """``"0.01"`` (mm, isotropic) or ``"0.005+0.0025"`` (mm plus mm per metre of range)."""
+    try:
+        parts = [float(v) for v in text.split("+")]
+    except ValueError:
+        raise ValueError(f"--noise must be MM or MM+MM_PER_M, got {text!r}") from None
+    if len(parts) not in (1, 2) or not all(math.isfinite(v) and v >= 0 for v in parts) or parts[0] <= 0:
+        raise ValueError(f"--noise must be MM or MM+MM_PER_M with MM > 0, got {text!r}")
+    return parts[0] if len(parts) == 1 else (parts[0], parts[1])
+
+
+class _Progress:
+    """A progress bar per configuration, fed by engine events."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.bar = tqdm(
+            total=total,
+            unit="sweep",
+            desc="measuring",
+            file=sys.stderr,
+            disable=not enabled,
+            dynamic_ncols=True,
+        )
+        self.notes = {"retries": 0, "skipped": 0}
+
+    def emit(self, kind: str, data: dict[str, Any]) -> None:
+        if kind == "checkpoint":
+            self.bar.set_postfix_str(data["sweep"], refresh=False)
+            self.bar.update(1)
+        elif kind == "skipped":
+            self.notes["skipped"] += 1
+            self.bar.update(1)
+        elif kind in ("beam_break", "rejected", "rejected_point"):
+            self.notes["retries"] += 1
+        elif kind == "state" and data["state"] in ("succeeded", "failed", "cancelled"):
+            self.bar.close()
+
+
+def _truth_table(cal: Calibration, cell: SimCell) -> tuple[str, list[dict[str, Any]]]:
+    res = cal.identification
+    truth = {t.name: t for t in cell.true_errors(identifiable=True)}
+    rows = []
+    lines = [
+        f"{'parameter':12}{'unit':>5}{'true error':>13}{'identified':>13}{'difference':>13}{'sigma':>10}{'z':>7}"
+    ]
+    for k, name in enumerate(res.names):
+        if name not in truth:
+            continue
+        conv = math.degrees if res.parameter_is_angle[k] else float
+        t = truth[name]
+        ident = conv(res.values[k]) - t.nominal
+        sigma = conv(res.sigma[k])
+        diff = ident - t.error
+        rows.append(
+            {
+                "name": name,
+                "unit": t.unit,
+                "true_error": t.error,
+                "identified_error": ident,
+                "sigma": sigma,
+                "z": diff / sigma,
+            }
+        )
+        lines.append(
+            f"{name:12}{t.unit:>5}{t.error:+13.5f}{ident:+13.5f}{diff:+13.5f}{sigma:10.5f}{diff / sigma:+7.2f}"
+        )
+    return "\n".join(lines), rows
+
+
+def _write_outputs(
+    out: Path,
+    cal: Calibration,
+    run: RunResult,
+    report: dict[str, Any],
+    model: RobotModel,
+    plan_doc: dict[str, Any],
+) -> list[Path]:
+    files = []
+
+    def put(name: str, obj: Any) -> None:
+        formats.write_json(out / name, obj)
+        files.append(out / name)
+
+    put("plan.json", plan_doc)
+    put("sweeps_calibration.json", formats.sweeps_to_dict(run.sweeps["calibration"], model.name))
+    if run.sweeps["validation"]:
+        put("sweeps_validation.json", formats.sweeps_to_dict(run.sweeps["validation"], model.name))
+    put("poses_calibration.json", formats.poses_to_dict(cal.fits, cal.sigma_mm))
+    if cal.validation_fits is not None:
+        put("poses_validation.json", formats.poses_to_dict(cal.validation_fits, cal.sigma_mm))
+    put("model_calibrated.json", model_to_dict(cal.after))
+    put("report.json", report)
+    files += error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, out / "plots")
+    return files
+
+
+async def run_demo(opts: DemoOptions, robot: RobotModel) -> DemoResult:
+    t0 = time.perf_counter()
+    cell = make_sim_cell(robot, seed=opts.seed, noise_mm=opts.noise_mm)
+    await cell.connect(DEVICE_TIMEOUT_S)
+    try:
+        plan = Plan(
+            robot=model_to_dict(robot),
+            auto=AutoPlan(count=opts.configs, validation_count=opts.validation, seed=opts.seed),
+            sweep=SweepPlan(points=opts.points, step_deg=opts.step_deg),
+            joint_noise_deg=cell.robot.encoder_noise_deg,
+        )
+        start = await cell.robot.joints(DEVICE_TIMEOUT_S)
+        resolved = resolve(plan, cell.tracker_position_mm(), np.array(start))
+        opts.out.mkdir(parents=True, exist_ok=True)
+        events = JsonLinesSink(opts.out / "events.jsonl")
+        progress = _Progress(len(resolved.tasks), opts.progress)
+        engine = Engine(
+            cell.robot, cell.tracker, resolved, FanoutSink(events, progress), sleep=cell.clock.spend
+        )
+        try:
+            run = await engine.run()
+        finally:
+            events.close()
+            progress.bar.close()
+    finally:
+        await cell.close(DEVICE_TIMEOUT_S)
+    report: dict[str, Any] = {}
+    files: list[Path] = [opts.out / "events.jsonl"]
+    if run.state == JobState.SUCCEEDED and run.calibration is not None:
+        cal = run.calibration
+        report = formats.report_dict(cal)
+        _, truth_rows = _truth_table(cal, cell)
+        report["simulation"] = {
+            "seed": opts.seed,
+            "true_base": cell.true_base(),
+            "true_errors": truth_rows,
+            "simulated_cell_time_s": cell.clock.now_s,
+            "counters": run.counters,
+            "skipped": run.skipped,
+        }
+        report["planning"] = resolved.planning_report
+        plan_doc = {
+            "calibration": formats.joints_to_dict(
+                np.radians([t.targets_deg[0] for t in resolved.tasks if t.set == "calibration"])
+            ),
+            "validation": formats.joints_to_dict(
+                np.radians([t.targets_deg[0] for t in resolved.tasks if t.set == "validation"])
+            ),
+            "sweep": plan.sweep.model_dump(),
+            "planning": resolved.planning_report,
+        }
+        files += _write_outputs(opts.out, cal, run, report, robot, plan_doc)
+    return DemoResult(run, cell, report, files, time.perf_counter() - t0)
+
+
+def print_demo(result: DemoResult, opts: DemoOptions) -> None:
+    run = result.run
+    if run.state != JobState.SUCCEEDED or run.calibration is None:
+        print(f"demo {run.state.value}: {run.error}")
+        return
+    cal = run.calibration
+    res = cal.identification
+    p = result.report.get("planning", {})
+    print(
+        f"\nsimulated cell: {cal.identification.nominal.name}, seed {opts.seed}, "
+        f"{len(run.sweeps['calibration'])} + {len(run.sweeps['validation'])} sweeps of "
+        f"{opts.points} x {opts.step_deg:g} deg, {run.counters['points']} points, "
+        f"{result.cell.clock.now_s / 60:.1f} min of robot time"
+    )
+    if p:
+        print(
+            f"planning: {p['index']} {p['index_planned']:.4f} planned vs {p['index_random_mean']:.4f} random "
+            f"(x{p['index_planned'] / p['index_random_mean']:.2f}); motion {p['motion_time_planned_s']:.0f} s "
+            f"planned vs {p['motion_time_random_order_mean_s']:.0f} s in random order "
+            f"({1 - p['motion_time_planned_s'] / p['motion_time_random_order_mean_s']:.0%} less)"
+        )
+    if run.skipped or run.counters["beam_breaks"]:
+        print(
+            f"retries: {run.counters['beam_breaks']} beam breaks, {run.counters['rejected_sweeps']} "
+            f"rejected sweeps, skipped {run.skipped or 'none'}"
+        )
+    print(
+        f"identification from {cal.mode}: {len(res.names)} parameters, condition number "
+        f"{res.condition_number:.1f}, reduced chi-square {res.chi2_reduced:.3f}, point noise "
+        f"{cal.sigma_mm * 1000:.2f} um"
+    )
+    print()
+    print(tables.statistics_table(cal.statistics))
+    print(
+        "\nidentified against the true errors (the true robot re-expressed in the identifiable parameters):"
+    )
+    print(_truth_table(cal, result.cell)[0])
+    print(f"\nwrote {len(result.files)} files to {opts.out}/ (report.json, model_calibrated.json, plots/...)")
+    print(f"done in {result.elapsed_s:.1f} s")
+
+
+def demo(opts: DemoOptions, robot: RobotModel) -> int:
+    result = asyncio.run(run_demo(opts, robot))
+    print_demo(result, opts)
+    return 0 if result.run.state == JobState.SUCCEEDED else 1

@@ -1,0 +1,92 @@
+"""PNG plots of pose errors per configuration, in the manner of the seed paper's Figs. 6-14.
+
+Errors are model minus measured, in mm and degrees. Uses matplotlib's non-interactive Agg
+backend, so it runs on a machine with no screen.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from metrology.calibration import PoseFits  # noqa: E402
+from metrology.kinematics import forward  # noqa: E402
+from metrology.robot import RobotModel  # noqa: E402
+from metrology.stats import pose_errors  # noqa: E402
+
+AXES = ("x", "y", "z")
+
+
+def _errors(model: RobotModel, fits: PoseFits) -> dict[str, np.ndarray]:
+    return pose_errors(forward(model, fits.joints), fits.poses)
+
+
+def _components(ax, values: np.ndarray, unit: str, title: str) -> None:
+    idx = np.arange(1, len(values) + 1)
+    for i, name in enumerate(AXES):
+        ax.plot(idx, values[:, i], marker="o", ms=3, lw=1, label=f"{name}")
+    ax.axhline(0, color="0.5", lw=0.6)
+    ax.set_title(title)
+    ax.set_xlabel("configuration")
+    ax.set_ylabel(unit)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def error_plots(
+    before: RobotModel,
+    after: RobotModel,
+    calibration: PoseFits,
+    validation: PoseFits | None,
+    out: str | Path,
+) -> list[Path]:
+    """Write the figure set into ``out``; returns the paths written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    sets = [("calibration", calibration)] + ([("validation", validation)] if validation is not None else [])
+    absolute: dict[str, np.ndarray] = {}
+    for name, fits in sets:
+        eb, ea = _errors(before, fits), _errors(after, fits)
+        absolute[name] = ea["position_mm"]
+        fig, axes = plt.subplots(2, 1, figsize=(9, 6.5))
+        _components(axes[0], eb["xyz_mm"], "mm", f"position error along x, y, z, before calibration ({name})")
+        _components(axes[1], ea["xyz_mm"], "mm", f"position error along x, y, z, after calibration ({name})")
+        written.append(_save(fig, out / f"position_xyz_{name}.png"))
+        fig, axes = plt.subplots(2, 1, figsize=(9, 6.5))
+        _components(axes[0], eb["euler_deg"], "deg", f"Euler angle errors, before calibration ({name})")
+        _components(axes[1], ea["euler_deg"], "deg", f"Euler angle errors, after calibration ({name})")
+        written.append(_save(fig, out / f"orientation_{name}.png"))
+        fig, ax = plt.subplots(figsize=(9, 4))
+        idx = np.arange(1, len(fits.ids) + 1)
+        ax.bar(idx - 0.2, eb["position_mm"], width=0.4, label="before", color="tab:red")
+        ax.bar(idx + 0.2, ea["position_mm"], width=0.4, label="after", color="tab:green")
+        ax.set_yscale("log")
+        ax.set_title(f"absolute position error per pose ({name})")
+        ax.set_xlabel("configuration")
+        ax.set_ylabel("mm (log scale)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+        written.append(_save(fig, out / f"position_abs_{name}.png"))
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for name, values in absolute.items():
+        ax.plot(np.arange(1, len(values) + 1), values, marker="o", ms=3, lw=1, label=name)
+    ax.set_title("absolute position error after calibration, calibration and validation poses")
+    ax.set_xlabel("configuration")
+    ax.set_ylabel("mm")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    written.append(_save(fig, out / "position_abs_after.png"))
+    return written

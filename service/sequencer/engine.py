@@ -1,0 +1,398 @@
+"""The engine: runs a resolved plan step by step on a robot and a tracker, with declared states.
+
+Safety rules it keeps:
+
+- Every motion target is checked against the joint limits (and NaN/inf) before it reaches the
+  driver; the driver checks again.
+- The robot is stopped on every exit path (success, failure, cancel); each device's stop is
+  tried even if another's raises.
+- A protective stop pauses the run; nothing moves again until ``resume()`` is called and the
+  robot reports READY. The interrupted sweep is measured again from its first point.
+- A point is recorded only if the tracker measured it and the robot did not move while it did;
+  a sweep is used only if it passes the sweep checks (other joints still, last joint moving,
+  plane/circle RMS and step angles within tolerance); otherwise it is measured again, up to
+  ``sweep_retries`` times, and then skipped, never recorded as good.
+- Nothing is re-run automatically after a crash: a run that died is ``interrupted`` and stays so.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.interfaces import (
+    BeamBroken,
+    DeviceError,
+    MeasurementTimeout,
+    NotReady,
+    ProtectiveStop,
+    Robot,
+    RobotState,
+    Tracker,
+    validate_target,
+)
+from metrology.calibration import Calibration, calibrate, fit_sweeps
+from metrology.errors import InputError
+from metrology.sweep import Sweep
+from service.sequencer.plan import ResolvedPlan, SweepTask
+from service.sequencer.sinks import MemorySink, Sink
+from service.sequencer.steps import Step, sweep_steps
+
+log = logging.getLogger(__name__)
+MIN_CALIBRATION_SWEEPS = 8
+
+
+class JobState(enum.StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    PAUSING = "pausing"
+    PAUSED = "paused"
+    CANCELLING = "cancelling"
+    CANCELLED = "cancelled"
+    FAILED = "failed"
+    SUCCEEDED = "succeeded"
+    INTERRUPTED = "interrupted"  # the process died mid-run (set by the job store on restart)
+
+
+TERMINAL = frozenset({JobState.CANCELLED, JobState.FAILED, JobState.SUCCEEDED, JobState.INTERRUPTED})
+
+
+class Cancelled(Exception):
+    """The run was cancelled."""
+
+
+class SweepFailed(Exception):
+    """This attempt at a sweep produced no usable data."""
+
+
+class _Restart(Exception):
+    """A protective stop interrupted the sweep; measure it again from the start after resume."""
+
+
+@dataclass
+class RunResult:
+    state: JobState
+    sweeps: dict[str, list[Sweep]]
+    skipped: list[str]
+    calibration: Calibration | None
+    error: str | None
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+class Engine:
+    """Runs one resolved plan. ``sleep`` spends settle and retry time (default: real time)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        tracker: Tracker,
+        resolved: ResolvedPlan,
+        sink: Sink | None = None,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        device_timeout_s: float = 5.0,
+        step_hook: Callable[[Step], None] | None = None,
+        identify: bool = True,
+    ) -> None:
+        self.robot, self.tracker, self.resolved = robot, tracker, resolved
+        self.plan = resolved.plan
+        self.sink: Sink = sink if sink is not None else MemorySink()
+        self._sleep = sleep
+        self.device_timeout_s = device_timeout_s
+        self.step_hook = step_hook
+        self.identify = identify
+        self.state = JobState.QUEUED
+        self.reason: str | None = None
+        self.current: Step | None = None
+        self.done = 0
+        self.total = len(resolved.tasks)
+        self.counters = {
+            "points": 0,
+            "beam_breaks": 0,
+            "rejected_points": 0,
+            "rejected_sweeps": 0,
+            "protective_stops": 0,
+        }
+        self._pause_requested = False
+        self._resume = asyncio.Event()
+        self._cancel = asyncio.Event()
+        self._limits = resolved.model.limits
+
+    # -- control -----------------------------------------------------------------------------
+    def pause(self) -> bool:
+        """Ask the run to pause at the next step boundary. False if it cannot pause now."""
+        if self.state not in (JobState.RUNNING, JobState.QUEUED):
+            return False
+        self._pause_requested = True
+        self._set(JobState.PAUSING)
+        return True
+
+    def resume(self) -> bool:
+        """Continue a paused run (after a protective stop: once the robot is READY again)."""
+        if self.state not in (JobState.PAUSED, JobState.PAUSING):
+            return False
+        self._pause_requested = False
+        self._resume.set()
+        if self.state == JobState.PAUSING:
+            self._set(JobState.RUNNING)
+        return True
+
+    def cancel(self) -> bool:
+        """Stop the robot and end the run as soon as possible."""
+        if self.state in TERMINAL:
+            return False
+        self._cancel.set()
+        self._set(JobState.CANCELLING)
+        return True
+
+    # -- running -----------------------------------------------------------------------------
+    def _set(self, state: JobState, reason: str | None = None) -> None:
+        self.state = state
+        self.reason = reason
+        self.sink.emit(
+            "state", {"state": state.value, "reason": reason, "done": self.done, "total": self.total}
+        )
+
+    async def run(self) -> RunResult:
+        sweeps: dict[str, list[Sweep]] = {"calibration": [], "validation": []}
+        skipped: list[str] = []
+        calibration = None
+        error = None
+        if self.state == JobState.QUEUED:
+            self._set(JobState.RUNNING)
+        try:
+            await self._verify_robot()
+            for task in self.resolved.tasks:
+                sweep = await self._run_task(task)
+                if sweep is None:
+                    skipped.append(task.id)
+                else:
+                    sweeps[task.set].append(sweep)
+                self.done += 1
+            await self._stop_all()
+            if self.identify:
+                calibration = self._identify(sweeps)
+            self._set(JobState.SUCCEEDED)
+        except Cancelled:
+            self._set(JobState.CANCELLED, "cancelled by request")
+        except (DeviceError, InputError, SweepFailed, ValueError) as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            self._set(JobState.FAILED, error)
+        except BaseException as exc:  # also CancelledError of the task running us
+            error = f"{type(exc).__name__}: {exc}"
+            self._set(JobState.FAILED, error)
+            raise
+        finally:
+            await self._stop_all()
+        result = RunResult(self.state, sweeps, skipped, calibration, error, dict(self.counters))
+        self.sink.emit(
+            "result",
+            {"state": self.state.value, "skipped": skipped, "error": error, "counters": self.counters},
+        )
+        return result
+
+    def _identify(self, sweeps: dict[str, list[Sweep]]) -> Calibration:
+        cal = sweeps["calibration"]
+        if len(cal) < MIN_CALIBRATION_SWEEPS:
+            raise SweepFailed(
+                f"only {len(cal)} usable calibration sweeps; at least {MIN_CALIBRATION_SWEEPS} are needed"
+            )
+        return calibrate(
+            self.resolved.model,
+            cal,
+            sweeps["validation"] or None,
+            mode=self.plan.identification,
+            tolerances=self.plan.tolerances.tolerances(),
+            joint_sigma=math.radians(self.plan.joint_noise_deg),
+        )
+
+    async def _stop_all(self) -> None:
+        """Stop every device that can stop, each on its own: one failing does not spare the rest."""
+        for dev in (self.robot, self.tracker):
+            stop = getattr(dev, "stop", None)
+            if stop is None:
+                continue
+            try:
+                await stop(self.device_timeout_s)
+            except Exception as exc:  # noqa: BLE001 - keep stopping the others
+                log.error("stop of %s failed: %s", type(dev).__name__, exc)
+                self.sink.emit("stop_failed", {"device": type(dev).__name__, "error": str(exc)})
+
+    async def _verify_robot(self) -> None:
+        if self.robot.state == RobotState.UNVERIFIED:
+            await self.robot.joints(self.device_timeout_s)
+        if self.robot.state != RobotState.READY:
+            raise NotReadyError(f"robot is {self.robot.state.value}, not ready")
+
+    async def _gate(self, step: Step) -> None:
+        """Step boundary: honour cancel and pause requests, then announce the step."""
+        if self._cancel.is_set():
+            raise Cancelled
+        if self._pause_requested:
+            await self._wait_paused("paused by request")
+        self.current = step
+        if self.step_hook is not None:
+            self.step_hook(step)
+
+    async def _wait_paused(self, reason: str) -> None:
+        await self._stop_all()
+        self._resume.clear()
+        self._set(JobState.PAUSED, reason)
+        while True:
+            waiter = asyncio.ensure_future(self._resume.wait())
+            canceller = asyncio.ensure_future(self._cancel.wait())
+            await asyncio.wait({waiter, canceller}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            canceller.cancel()
+            if self._cancel.is_set():
+                raise Cancelled
+            self._resume.clear()
+            if self.robot.state == RobotState.UNVERIFIED:
+                await self.robot.joints(self.device_timeout_s)
+            if self.robot.state == RobotState.READY:
+                break
+            self._set(JobState.PAUSED, f"robot is {self.robot.state.value}: reset it, then resume")
+        self._pause_requested = False
+        self._set(JobState.RUNNING)
+
+    async def _run_task(self, task: SweepTask) -> Sweep | None:
+        attempts = 0
+        while True:
+            try:
+                return await self._measure_sweep(task, attempts)
+            except _Restart:
+                continue  # a protective stop: not the sweep's fault, not counted
+            except SweepFailed as exc:
+                attempts += 1
+                self.counters["rejected_sweeps"] += 1
+                self.sink.emit(
+                    "rejected", {"sweep": task.id, "set": task.set, "attempt": attempts, "reason": str(exc)}
+                )
+                if attempts > self.plan.sweep_retries:
+                    self.sink.emit("skipped", {"sweep": task.id, "set": task.set, "reason": str(exc)})
+                    return None
+
+    async def _measure_sweep(self, task: SweepTask, attempt: int) -> Sweep:
+        joints: list[tuple[float, ...]] = []
+        xyz: list[tuple[float, float, float]] = []
+        for step in sweep_steps(task.id, task.targets_deg, self.plan.settle_s):
+            await self._gate(step)
+            if step.kind == "move":
+                await self._move(step)
+            elif step.kind == "settle":
+                await self._sleep(step.seconds)
+            elif step.kind == "measure":
+                q, p = await self._measure(step)
+                joints.append(q)
+                xyz.append(p)
+                self.counters["points"] += 1
+                self.sink.emit(
+                    "point",
+                    {
+                        "sweep": task.id,
+                        "set": task.set,
+                        "point": step.point,
+                        "attempt": attempt,
+                        "joints_deg": list(q),
+                        "xyz_mm": list(p),
+                    },
+                )
+            elif step.kind == "fit":
+                sweep = Sweep(task.id, np.radians(np.array(joints)), np.array(xyz))
+                try:
+                    fits = fit_sweeps([sweep], "ml", None, self.plan.tolerances.tolerances())
+                except InputError as exc:
+                    raise SweepFailed(exc.message if exc.where.endswith("points") else str(exc)) from None
+                self.sink.emit(
+                    "pose",
+                    {
+                        "sweep": task.id,
+                        "set": task.set,
+                        "joints_deg": list(np.degrees(sweep.joints[0])),
+                        "position_mm": fits.poses[0, :3, 3].tolist(),
+                        "rotation": fits.poses[0, :3, :3].tolist(),
+                        "radius_mm": float(fits.radius[0]),
+                        "rms_mm": float(fits.rms[0]),
+                        "plane_rms_mm": float(fits.plane_rms[0]),
+                        "circle_rms_mm": float(fits.circle_rms[0]),
+                    },
+                )
+            elif step.kind == "checkpoint":
+                self.sink.emit("checkpoint", {"sweep": task.id, "done": self.done + 1, "total": self.total})
+        return sweep
+
+    async def _move(self, step: Step) -> None:
+        target = validate_target(step.target_deg, [tuple(np.degrees(r)) for r in self._limits])
+        move = asyncio.ensure_future(
+            self.robot.move_joints(target, self.plan.speed_deg_s, self.plan.move_timeout_s)
+        )
+        canceller = asyncio.ensure_future(self._cancel.wait())
+        try:
+            await asyncio.wait({move, canceller}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            canceller.cancel()
+        if not move.done():
+            move.cancel()
+            await asyncio.gather(move, return_exceptions=True)
+            raise Cancelled
+        try:
+            move.result()
+        except ProtectiveStop as exc:
+            self.counters["protective_stops"] += 1
+            self.sink.emit(
+                "protective_stop", {"sweep": step.sweep_id, "point": step.point, "error": str(exc)}
+            )
+            await self._wait_paused(f"protective stop: {exc}")
+            raise _Restart from None
+
+    async def _measure(self, step: Step) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+        tol = math.radians(self.plan.tolerances.still_deg)
+        last = "no attempt"
+        for attempt in range(self.plan.measure_retries + 1):
+            if attempt:
+                await self._gate(step)
+                await self._sleep(self.plan.retry_delay_s)
+            before = await self.robot.joints(self.device_timeout_s)
+            try:
+                m = await self.tracker.measure(self.plan.measure_timeout_s)
+            except (BeamBroken, MeasurementTimeout, NotReady) as exc:
+                self.counters["beam_breaks"] += 1
+                last = f"{type(exc).__name__}: {exc}"
+                self.sink.emit(
+                    "beam_break",
+                    {"sweep": step.sweep_id, "point": step.point, "attempt": attempt, "error": last},
+                )
+                continue
+            after = await self.robot.joints(self.device_timeout_s)
+            moved = float(np.max(np.abs(np.radians(np.subtract(after, before)))))
+            if not all(math.isfinite(v) for v in (*m.xyz_mm, *after)):
+                last = "non-finite measurement"
+            elif moved > tol:
+                last = f"robot moved {math.degrees(moved):.4f} deg while measuring"
+            else:
+                return tuple(float(v) for v in after), tuple(float(v) for v in m.xyz_mm)
+            self.counters["rejected_points"] += 1
+            self.sink.emit("rejected_point", {"sweep": step.sweep_id, "point": step.point, "reason": last})
+        raise SweepFailed(
+            f"point {step.point} not measured after {self.plan.measure_retries + 1} tries ({last})"
+        )
+
+
+class NotReadyError(DeviceError):
+    """The robot is not in a state that allows a run to start."""
+
+
+def summary(result: RunResult) -> dict[str, Any]:
+    return {
+        "state": result.state.value,
+        "skipped": result.skipped,
+        "error": result.error,
+        "sweeps": {k: len(v) for k, v in result.sweeps.items()},
+        "counters": result.counters,
+    }
