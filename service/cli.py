@@ -180,8 +180,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     formats.write_json(args.output, formats.joints_to_dict(configs))
     print(
-        f"planned {len(configs)} configurations for {model.name}, sweeps of {points} x {step:g} deg, "
-        f"tracker at {at} mm"
+        f"planned {len(configs)} configurations for {model.name}, sweeps of {points} x {step:g} deg, tracker at {at} mm"
     )
     print(
         f"observability {rep['index']}: {rep['index_planned']:.4f} planned vs "
@@ -200,17 +199,12 @@ def cmd_example(args: argparse.Namespace) -> int:
     for src in sorted(EXAMPLES.glob("*.json")):
         formats.write_json(out / src.name, json.loads(src.read_text(encoding="utf-8")))
         print(f"wrote {out / src.name}")
-    print(
-        f"try: arcpose calibrate {out / 'ha06_sweeps.json'} --robot ha06 "
-        f"--validate {out / 'ha06_validation.json'}"
-    )
+    print(f"try: arcpose calibrate {out / 'ha06_sweeps.json'} --robot ha06 --validate {out / 'ha06_validation.json'}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="arcpose", description="Full-pose robot calibration (circle-point method)."
-    )
+    p = argparse.ArgumentParser(prog="arcpose", description="Full-pose robot calibration (circle-point method).")
     sub = p.add_subparsers(dest="command", required=True)
 
     f = sub.add_parser("fit", help="fit {E} poses to sweeps (arcpose.sweeps/1 -> arcpose.poses/1)")
@@ -250,9 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_predict)
 
     d = sub.add_parser("demo", help="run a whole calibration on a simulated cell (the main job)")
-    d.add_argument(
-        "--robot", default="ha06", help="built-in robot name or arcpose.robot/1 file (default ha06)"
-    )
+    d.add_argument("--robot", default="ha06", help="built-in robot name or arcpose.robot/1 file (default ha06)")
     d.add_argument("--seed", type=int, default=0, help="seed of the simulated errors, noise and plan")
     d.add_argument("--configs", type=int, default=56, help="planned calibration configurations (default 56)")
     d.add_argument("--validation", type=int, help="random validation configurations (default: as --configs)")
@@ -268,9 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--tracker-at", required=True, help="tracker position X,Y,Z in the robot base frame, mm")
     pl.add_argument("-o", "--output", required=True, help="joints file to write")
     pl.add_argument("--sweep", default="6x20", help="points x step in deg (default 6x20)")
-    pl.add_argument(
-        "--index", choices=("O1", "O3", "O4"), default="O1", help="observability index (default O1)"
-    )
+    pl.add_argument("--index", choices=("O1", "O3", "O4"), default="O1", help="observability index (default O1)")
     pl.add_argument("--pool", type=int, default=600, help="random candidates to choose from (default 600)")
     pl.add_argument("--half-angle", type=float, default=30.0, help="reflector acceptance half-angle, deg")
     pl.add_argument("--speed", type=float, default=30.0, help="joint speed for the motion-time order, deg/s")

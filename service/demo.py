@@ -106,9 +106,7 @@ def _truth_table(cal: Calibration, cell: SimCell) -> tuple[str, list[dict[str, A
     res = cal.identification
     truth = {t.name: t for t in cell.true_errors(identifiable=True)}
     rows = []
-    lines = [
-        f"{'parameter':12}{'unit':>5}{'true error':>13}{'identified':>13}{'difference':>13}{'sigma':>10}{'z':>7}"
-    ]
+    lines = [f"{'parameter':12}{'unit':>5}{'true error':>13}{'identified':>13}{'difference':>13}{'sigma':>10}{'z':>7}"]
     for k, name in enumerate(res.names):
         if name not in truth:
             continue
@@ -176,9 +174,7 @@ async def run_demo(opts: DemoOptions, robot: RobotModel) -> DemoResult:
         opts.out.mkdir(parents=True, exist_ok=True)
         events = JsonLinesSink(opts.out / "events.jsonl")
         progress = _Progress(len(resolved.tasks), opts.progress)
-        engine = Engine(
-            cell.robot, cell.tracker, resolved, FanoutSink(events, progress), sleep=cell.clock.spend
-        )
+        engine = Engine(cell.robot, cell.tracker, resolved, FanoutSink(events, progress), sleep=cell.clock.spend)
         try:
             run = await engine.run()
         finally:
@@ -248,9 +244,7 @@ def print_demo(result: DemoResult, opts: DemoOptions) -> None:
     )
     print()
     print(tables.statistics_table(cal.statistics))
-    print(
-        "\nidentified against the true errors (the true robot re-expressed in the identifiable parameters):"
-    )
+    print("\nidentified against the true errors (the true robot re-expressed in the identifiable parameters):")
     print(_truth_table(cal, result.cell)[0])
     print(f"\nwrote {len(result.files)} files to {opts.out}/ (report.json, model_calibrated.json, plots/...)")
     print(f"done in {result.elapsed_s:.1f} s")

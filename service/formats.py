@@ -56,9 +56,7 @@ def read_json(path: str | Path) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise FileInputError(
-            path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}"
-        ) from None
+        raise FileInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
 
 
 def load(path: str | Path, parse):
@@ -168,9 +166,7 @@ def robot_from_arg(arg: str) -> RobotModel:
     if arg in builtin_models():
         return builtin_model(arg)
     if not Path(arg).exists():
-        raise FileInputError(
-            arg, "", f"no such file, and not a built-in robot ({', '.join(builtin_models())})"
-        )
+        raise FileInputError(arg, "", f"no such file, and not a built-in robot ({', '.join(builtin_models())})")
     return load(arg, model_from_dict)
 
 

@@ -21,9 +21,9 @@ import asyncio
 import enum
 import logging
 import math
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -47,6 +47,12 @@ from service.sequencer.steps import Step, sweep_steps
 
 log = logging.getLogger(__name__)
 MIN_CALIBRATION_SWEEPS = 8
+
+
+class Stoppable(Protocol):
+    """Anything that moves and can be told to stop (the robot, an external axis, a turntable)."""
+
+    async def stop(self, timeout_s: float) -> None: ...
 
 
 class JobState(enum.StrEnum):
@@ -99,6 +105,7 @@ class Engine:
         device_timeout_s: float = 5.0,
         step_hook: Callable[[Step], None] | None = None,
         identify: bool = True,
+        also_stop: Sequence[Stoppable] = (),
     ) -> None:
         self.robot, self.tracker, self.resolved = robot, tracker, resolved
         self.plan = resolved.plan
@@ -107,6 +114,7 @@ class Engine:
         self.device_timeout_s = device_timeout_s
         self.step_hook = step_hook
         self.identify = identify
+        self.stoppables: tuple[Stoppable, ...] = (robot, *also_stop)
         self.state = JobState.QUEUED
         self.reason: str | None = None
         self.current: Step | None = None
@@ -155,9 +163,7 @@ class Engine:
     def _set(self, state: JobState, reason: str | None = None) -> None:
         self.state = state
         self.reason = reason
-        self.sink.emit(
-            "state", {"state": state.value, "reason": reason, "done": self.done, "total": self.total}
-        )
+        self.sink.emit("state", {"state": state.value, "reason": reason, "done": self.done, "total": self.total})
 
     async def run(self) -> RunResult:
         sweeps: dict[str, list[Sweep]] = {"calibration": [], "validation": []}
@@ -213,16 +219,14 @@ class Engine:
         )
 
     async def _stop_all(self) -> None:
-        """Stop every device that can stop, each on its own: one failing does not spare the rest."""
-        for dev in (self.robot, self.tracker):
-            stop = getattr(dev, "stop", None)
-            if stop is None:
-                continue
+        """Stop the robot and every other device given, each on its own: one failing (raising or
+        timing out) does not spare the rest."""
+        for dev in self.stoppables:
             try:
-                await stop(self.device_timeout_s)
+                await dev.stop(self.device_timeout_s)
             except Exception as exc:  # noqa: BLE001 - keep stopping the others
                 log.error("stop of %s failed: %s", type(dev).__name__, exc)
-                self.sink.emit("stop_failed", {"device": type(dev).__name__, "error": str(exc)})
+                self.sink.emit("stop_failed", {"device": type(dev).__name__, "error": f"{type(exc).__name__}: {exc}"})
 
     async def _verify_robot(self) -> None:
         if self.robot.state == RobotState.UNVERIFIED:
@@ -271,9 +275,7 @@ class Engine:
             except SweepFailed as exc:
                 attempts += 1
                 self.counters["rejected_sweeps"] += 1
-                self.sink.emit(
-                    "rejected", {"sweep": task.id, "set": task.set, "attempt": attempts, "reason": str(exc)}
-                )
+                self.sink.emit("rejected", {"sweep": task.id, "set": task.set, "attempt": attempts, "reason": str(exc)})
                 if attempts > self.plan.sweep_retries:
                     self.sink.emit("skipped", {"sweep": task.id, "set": task.set, "reason": str(exc)})
                     return None
@@ -329,9 +331,7 @@ class Engine:
 
     async def _move(self, step: Step) -> None:
         target = validate_target(step.target_deg, [tuple(np.degrees(r)) for r in self._limits])
-        move = asyncio.ensure_future(
-            self.robot.move_joints(target, self.plan.speed_deg_s, self.plan.move_timeout_s)
-        )
+        move = asyncio.ensure_future(self.robot.move_joints(target, self.plan.speed_deg_s, self.plan.move_timeout_s))
         canceller = asyncio.ensure_future(self._cancel.wait())
         try:
             await asyncio.wait({move, canceller}, return_when=asyncio.FIRST_COMPLETED)
@@ -345,9 +345,7 @@ class Engine:
             move.result()
         except ProtectiveStop as exc:
             self.counters["protective_stops"] += 1
-            self.sink.emit(
-                "protective_stop", {"sweep": step.sweep_id, "point": step.point, "error": str(exc)}
-            )
+            self.sink.emit("protective_stop", {"sweep": step.sweep_id, "point": step.point, "error": str(exc)})
             await self._wait_paused(f"protective stop: {exc}")
             raise _Restart from None
 
@@ -379,9 +377,7 @@ class Engine:
                 return tuple(float(v) for v in after), tuple(float(v) for v in m.xyz_mm)
             self.counters["rejected_points"] += 1
             self.sink.emit("rejected_point", {"sweep": step.sweep_id, "point": step.point, "reason": last})
-        raise SweepFailed(
-            f"point {step.point} not measured after {self.plan.measure_retries + 1} tries ({last})"
-        )
+        raise SweepFailed(f"point {step.point} not measured after {self.plan.measure_retries + 1} tries ({last})")
 
 
 class NotReadyError(DeviceError):

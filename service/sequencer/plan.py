@@ -40,7 +40,8 @@ class AutoPlan(BaseModel):
     index: Literal["O1", "O3", "O4"] = "O1"
     seed: int = 0
     tracker_at_mm: tuple[float, float, float] | None = None  # robot base frame; None: ask the cell
-    half_angle_deg: float = Field(30.0, gt=0.0, le=90.0)
+    half_angle_deg: float = Field(30.0, gt=0.0, le=90.0)  # the reflector's acceptance half-angle
+    view_margin_deg: float = Field(5.0, ge=0.0, le=45.0)  # planned inside it, for the model's errors
     order: bool = True
 
 
@@ -132,9 +133,7 @@ def resolve(
         cal = np.radians(np.array(plan.configurations_deg, dtype=float))
         val = np.radians(np.array(plan.validation_deg or [], dtype=float)).reshape(-1, model.n_joints)
     elif plan.auto is not None:
-        cal, val, report = auto_configurations(
-            model, plan.auto, spec, tracker_at_mm, start_deg, plan.speed_deg_s
-        )
+        cal, val, report = auto_configurations(model, plan.auto, spec, tracker_at_mm, start_deg, plan.speed_deg_s)
     else:
         raise InputError("plan", "give configurations_deg or auto")
     for name, configs in (("configurations_deg", cal), ("validation_deg", val)):
@@ -157,15 +156,14 @@ def auto_configurations(
     if at is None:
         raise InputError("auto.tracker_at_mm", "the tracker's position is needed for line of sight")
     rng = np.random.default_rng(auto.seed)
-    view = planning.View(tuple(float(v) for v in at), math.radians(auto.half_angle_deg))
+    half = max(auto.half_angle_deg - auto.view_margin_deg, 1.0)
+    view = planning.View(tuple(float(v) for v in at), math.radians(half))
     pool = planning.candidates(model, auto.pool + auto.validation_count, spec, view, rng)
     pool, val = pool[: auto.pool], pool[auto.pool :]
     sel = planning.select(model, pool, auto.count, spec, auto.index)
     cal = pool[sel]
     random_index = [
-        planning.observability(
-            model, pool[rng.choice(len(pool), auto.count, replace=False)], spec, auto.index
-        )
+        planning.observability(model, pool[rng.choice(len(pool), auto.count, replace=False)], spec, auto.index)
         for _ in range(20)
     ]
     speed = np.full(model.n_joints, math.radians(speed_deg_s))
@@ -177,9 +175,7 @@ def auto_configurations(
         cal = cal[perm]
     else:
         planned = given
-    shuffled = [
-        planning.tour_time(cal[rng.permutation(len(cal))], spec, speed, accel, start) for _ in range(20)
-    ]
+    shuffled = [planning.tour_time(cal[rng.permutation(len(cal))], spec, speed, accel, start) for _ in range(20)]
     report = {
         "index": auto.index,
         "index_planned": planning.observability(model, cal, spec, auto.index),
