@@ -79,6 +79,25 @@ class Robot:
             t = t @ rz(link.get("theta", 0.0) + q)
         return t @ rz(self.tool["phi"]) @ tx(self.tool["a"]) @ tz(self.tool["d"])
 
+    @classmethod
+    def from_model_dict(cls, d: dict) -> Robot:
+        """A Robot from an arcpose.robot/1 dictionary (read here independently of the package)."""
+        links = [
+            {
+                "alpha": lk["alpha_deg"],
+                "a": lk["a_mm"],
+                "beta": lk.get("beta_deg", 0.0),
+                "d": lk["d_mm"],
+                "theta": lk.get("theta_deg", 0.0),
+            }
+            for lk in d["links"]
+        ]
+        t = d["tool"]
+        b = d.get("base", {"xyz_mm": [0, 0, 0], "rpy_deg": [0, 0, 0]})
+        return cls(
+            links, {"phi": t["phi_deg"], "a": t["a_mm"], "d": t["d_mm"]}, tuple(b["xyz_mm"]), tuple(b["rpy_deg"])
+        )
+
     def model_dict(self, name: str = "robot") -> dict:
         """The arcpose.robot/1 dictionary of this robot."""
         return {
@@ -109,9 +128,7 @@ def ha06() -> Robot:
     )
 
 
-def perturbed(
-    nominal: Robot, rng: np.random.Generator, mm: float = 1.0, deg: float = 0.1, far: bool = True
-) -> Robot:
+def perturbed(nominal: Robot, rng: np.random.Generator, mm: float = 1.0, deg: float = 0.1, far: bool = True) -> Robot:
     """A 'true' robot: Gaussian errors of about ``mm`` and ``deg`` on identifiable parameters,
     beta of link 3, the tool; and the tracker 2-3 m away at an arbitrary orientation."""
     links = [dict(lk) for lk in nominal.links]

@@ -1,0 +1,120 @@
+"""``arcpose demo`` end to end, and the proof that the sequencer adds no error."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import numpy as np
+import pytest
+
+import simdata
+from metrology.calibration import calibrate
+from metrology.kinematics import forward
+from metrology.robot import builtin_model, model_to_dict
+from metrology.sweep import Sweep
+from service.cli import main
+from service.demo import DemoOptions, run_demo
+
+
+def _offline_error(result, seed: int) -> tuple[float, float]:
+    """Mean validation error vs truth of the demo, and of an offline calibration on points made
+    straight from the same true robot and noise model (independent FK), at the same configurations."""
+    cell = result.cell
+    truth = simdata.Robot.from_model_dict(model_to_dict(cell.true_model))
+    rng = np.random.default_rng(1000 + seed)
+    enc = cell.robot.encoder_noise_deg
+    offline = []
+    for s in result.run.sweeps["calibration"]:
+        commanded = np.degrees(s.joints[0])
+        joints, _ = simdata.sweep_points(truth, commanded, rng, points=len(s.xyz), sigma_mm=0.0)
+        xyz = np.array([truth.fk(q)[:3, 3] for q in joints])
+        sigma = cell.tracker.sigma_at_mm(np.linalg.norm(xyz, axis=1).mean())
+        xyz = xyz + rng.normal(0.0, sigma, xyz.shape)
+        read = joints + rng.normal(0.0, enc, joints.shape)
+        offline.append(Sweep(s.id, np.radians(read), xyz))
+    cal = calibrate(builtin_model("ha06"), offline, joint_sigma=math.radians(enc))
+    val = np.array([np.degrees(s.joints[0]) for s in result.run.sweeps["validation"]])
+    true_p = np.array([truth.fk(q)[:3, 3] for q in val])
+
+    def err(model):
+        return float(np.linalg.norm(forward(model, np.radians(val))[:, :3, 3] - true_p, axis=1).mean())
+
+    return err(result.run.calibration.after), err(cal.after)
+
+
+def _demo(tmp_path, seed: int, configs: int = 28):
+    opts = DemoOptions(seed=seed, configs=configs, validation=configs, out=tmp_path / f"d{seed}", progress=False)
+    return asyncio.run(run_demo(opts, builtin_model("ha06")))
+
+
+@pytest.mark.parametrize(
+    "seeds", [pytest.param(range(3), id="3-seeds"), pytest.param(range(3, 13), id="10-seeds", marks=pytest.mark.slow)]
+)
+def test_sequencer_adds_no_error(tmp_path, seeds):
+    pairs = [_offline_error(_demo(tmp_path, s), s) for s in seeds]
+    demo_err, offline_err = (np.mean(v) for v in zip(*pairs, strict=True))
+    print(f"demo {demo_err * 1000:.2f} um, offline {offline_err * 1000:.2f} um, ratio {demo_err / offline_err:.3f}")
+    assert demo_err <= 1.2 * offline_err
+
+
+def test_demo_cli_writes_the_report_folder(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code = main(
+        [
+            "demo",
+            "--configs",
+            "20",
+            "--validation",
+            "12",
+            "--sweep",
+            "7x15",
+            "--noise",
+            "0.01",
+            "--seed",
+            "4",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    text = capsys.readouterr().out
+    assert code == 0
+    assert "identified against the true errors" in text and "validation (n=12)" in text
+    report = json.loads((out / "report.json").read_text())
+    assert report["format"] == "arcpose.report/1" and len(report["parameters"]) == 27
+    after = report["statistics"]["validation"]["after"]["position_mm"]["mean"]
+    assert after < 0.05 < report["statistics"]["validation"]["before"]["position_mm"]["mean"]
+    z = np.array([r["z"] for r in report["simulation"]["true_errors"]])
+    assert np.all(np.abs(z) < 5)
+    for name in (
+        "model_calibrated.json",
+        "poses_calibration.json",
+        "sweeps_calibration.json",
+        "plan.json",
+        "events.jsonl",
+        "plots/position_abs_validation.png",
+        "plots/orientation_calibration.png",
+    ):
+        assert (out / name).stat().st_size > 0, name
+    sweeps = json.loads((out / "sweeps_calibration.json").read_text())
+    assert {len(s["points"]) for s in sweeps["sweeps"]} == {7}
+    # The folder's sweeps re-run offline through `arcpose calibrate`.
+    assert main(["calibrate", str(out / "sweeps_calibration.json"), "--robot", "ha06"]) == 0
+
+
+@pytest.mark.parametrize(
+    "argv,fragment",
+    [
+        (["--sweep", "6by20"], "--sweep"),
+        (["--noise", "-1"], "--noise"),
+        (["--configs", "2"], "--configs"),
+        (["--robot", "nope"], "not a built-in robot"),
+    ],
+)
+def test_demo_bad_options_exit_2(tmp_path, capsys, argv, fragment):
+    assert main(["demo", "--out", str(tmp_path / "x"), "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
