@@ -57,21 +57,21 @@ def exp_so3(w: ArrayLike) -> Array:
 
 
 def log_so3(r: ArrayLike) -> Array:
-    """Rotation vector (rad) of rotation matrices ``(..., 3, 3)``; robust near 0 and pi."""
+    """Rotation vector (rad) of rotation matrices ``(..., 3, 3)``; full precision near 0 and pi."""
     r = np.asarray(r, dtype=float)
-    cos = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(cos)
     v = np.stack(
         [r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]],
         axis=-1,
     )
-    sin = np.sin(th)
+    cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
+    sin2 = np.linalg.norm(v, axis=-1)  # 2 sin(theta)
+    th = np.arctan2(sin2 / 2.0, cos)  # accurate at every angle, unlike arccos
     small = th < 1e-6
-    scale = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.where(small, 1.0, sin)))
+    scale = np.where(small, 0.5 + th**2 / 12.0, th / np.where(sin2 > 0, sin2, 1.0))
     out = v * scale[..., None]
     near_pi = th > np.pi - 1e-4
     if np.any(near_pi):
-        # Axis from the symmetric part: R + I = 2 n n^T (1 - cos) + ... near pi.
+        # Axis from the symmetric part, (R + R^T) / 2 - cos I = (1 - cos) n n^T, signed by v.
         rp = r[near_pi]
         b = (rp + np.swapaxes(rp, -1, -2)) / 2.0 - np.eye(3) * cos[near_pi][..., None, None]
         diag = np.diagonal(b, axis1=-2, axis2=-1)
@@ -92,11 +92,15 @@ def angle_between(ra: ArrayLike, rb: ArrayLike) -> Array:
 
 
 def euler_xyz(r: ArrayLike) -> Array:
-    """Angles ``(a, b, c)`` rad with ``R = Rx(a) Ry(b) Rz(c)``, shape ``(..., 3)``."""
+    """Angles ``(a, b, c)`` rad with ``R = Rx(a) Ry(b) Rz(c)``, shape ``(..., 3)``.
+
+    At gimbal lock (b = +-90 deg) only a + c or a - c is defined: a is set to 0 there.
+    """
     r = np.asarray(r, dtype=float)
     b = np.arcsin(np.clip(r[..., 0, 2], -1.0, 1.0))
-    a = np.arctan2(-r[..., 1, 2], r[..., 2, 2])
-    c = np.arctan2(-r[..., 0, 1], r[..., 0, 0])
+    locked = np.hypot(r[..., 1, 2], r[..., 2, 2]) < 1e-12
+    a = np.where(locked, 0.0, np.arctan2(-r[..., 1, 2], r[..., 2, 2]))
+    c = np.where(locked, np.arctan2(r[..., 1, 0], r[..., 1, 1]), np.arctan2(-r[..., 0, 1], r[..., 0, 0]))
     return np.stack([a, b, c], axis=-1)
 
 
@@ -113,11 +117,12 @@ def rpy_matrix(rpy: ArrayLike) -> Array:
 
 
 def matrix_rpy(r: ArrayLike) -> Array:
-    """``(roll, pitch, yaw)`` rad of ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    """``(roll, pitch, yaw)`` rad of ``R = Rz(yaw) Ry(pitch) Rx(roll)``; roll = 0 at gimbal lock."""
     r = np.asarray(r, dtype=float)
     pitch = np.arcsin(np.clip(-r[..., 2, 0], -1.0, 1.0))
-    roll = np.arctan2(r[..., 2, 1], r[..., 2, 2])
-    yaw = np.arctan2(r[..., 1, 0], r[..., 0, 0])
+    locked = np.hypot(r[..., 2, 1], r[..., 2, 2]) < 1e-12
+    roll = np.where(locked, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    yaw = np.where(locked, np.arctan2(-r[..., 0, 1], r[..., 1, 1]), np.arctan2(r[..., 1, 0], r[..., 0, 0]))
     return np.stack([roll, pitch, yaw], axis=-1)
 
 

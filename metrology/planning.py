@@ -61,13 +61,23 @@ def sweep_joints(configs: Array, spec: SweepSpec) -> Array:
     return q
 
 
+def view_angle(poses: Array, tracker_xyz, axis=(0.0, 0.0, 1.0)) -> Array:
+    """Angle (rad) between the reflector's axis (``axis`` in {E}) and the line to the tracker, for
+    {E} poses (..., 4, 4) in the tracker's frame of reference; NaN where they coincide."""
+    to_tracker = np.asarray(tracker_xyz, dtype=float) - poses[..., :3, 3]
+    dist = np.linalg.norm(to_tracker, axis=-1)
+    facing = poses[..., :3, :3] @ np.asarray(axis, dtype=float)
+    facing = facing / np.linalg.norm(facing, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.einsum("...i,...i->...", facing, to_tracker) / dist
+    return np.where(dist > 1e-9, np.arccos(np.clip(cos, -1.0, 1.0)), np.nan)
+
+
 def in_view(poses: Array, view: View) -> Array:
     """Whether the reflector at each {E} pose (..., 4, 4) sees the tracker (same frame)."""
-    to_tracker = np.asarray(view.tracker_xyz) - poses[..., :3, 3]
-    dist = np.linalg.norm(to_tracker, axis=-1)
-    facing = poses[..., :3, :3] @ np.asarray(view.axis, dtype=float)
-    cos = np.einsum("...i,...i->...", facing, to_tracker) / np.maximum(dist, 1e-9)
-    return (cos >= math.cos(view.half_angle)) & (dist >= view.min_range) & (dist <= view.max_range)
+    dist = np.linalg.norm(np.asarray(view.tracker_xyz) - poses[..., :3, 3], axis=-1)
+    angle = view_angle(poses, view.tracker_xyz, view.axis)
+    return (angle <= view.half_angle) & (dist >= view.min_range) & (dist <= view.max_range)
 
 
 def feasible(model: RobotModel, configs: Array, spec: SweepSpec, view: View | None) -> Array:
@@ -143,9 +153,7 @@ def observability(model: RobotModel, configs: Array, spec: SweepSpec, index: str
     return index_value(sv, len(configs), index)
 
 
-def select(
-    model: RobotModel, pool: Array, count: int, spec: SweepSpec, index: str = "O1", passes: int = 3
-) -> Array:
+def select(model: RobotModel, pool: Array, count: int, spec: SweepSpec, index: str = "O1", passes: int = 3) -> Array:
     """Indices into ``pool`` of ``count`` configurations that maximise the observability index."""
     if count > len(pool):
         raise ValueError(f"cannot select {count} configurations from a pool of {len(pool)}")
@@ -237,9 +245,7 @@ def order(
     return t, best
 
 
-def tour_time(
-    configs: Array, spec: SweepSpec, speed: Array, accel: Array, start: Array | None = None
-) -> float:
+def tour_time(configs: Array, spec: SweepSpec, speed: Array, accel: Array, start: Array | None = None) -> float:
     """Total travel time (s) visiting ``configs`` in the given order."""
     ends = configs.copy()
     ends[:, -1] += spec.offsets()[-1]

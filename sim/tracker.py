@@ -25,6 +25,7 @@ from drivers.errors import BeamBroken, MeasurementTimeout, NotReady, TrackerTime
 from drivers.interfaces import Measurement, TrackerState
 from drivers.timeouts import check_timeout, with_timeout
 from metrology.frames import invert
+from metrology.planning import view_angle
 from sim.clock import SimClock
 
 FAULT_KINDS = ("beam_break", "timeout", "not_ready")
@@ -126,13 +127,7 @@ class SimTracker:
         {E} in the base frame (default: the target's pose now); NaN if the reflector sits at the
         instrument itself."""
         pose = self.target.target_pose() if pose_base is None else np.asarray(pose_base, dtype=float)
-        to_tracker = np.asarray(self.position_in_base_mm) - pose[:3, 3]
-        distance = float(np.linalg.norm(to_tracker))
-        if distance < 1e-9:
-            return math.nan
-        normal = pose[:3, :3] @ self.reflector_axis
-        c = float(normal @ to_tracker) / distance
-        return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        return math.degrees(float(view_angle(pose, self.position_in_base_mm, self.reflector_axis)))
 
     def sigma_at_mm(self, distance_mm: float) -> float:
         """Per-axis noise standard deviation at ``distance_mm`` from the instrument."""

@@ -97,7 +97,6 @@ def test_exp_log_round_trip(r):
 @given(rotvec(1e-3), st.sampled_from([0, 1, 2]))
 def test_log_near_pi(dw, axis):
     # Rotations at and near pi: the axis must come out right even though sin(theta) ~ 0.
-    # (The loose 1e-7 is the precision bug pinned by test_log_near_pi_keeps_full_precision.)
     w = np.zeros(3)
     w[axis] = np.pi
     r = fr.exp_so3(w) @ fr.exp_so3(dw)
@@ -108,12 +107,6 @@ def test_log_near_pi(dw, axis):
     np.testing.assert_allclose(batch[1], 0.0, atol=1e-15)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: log_so3 takes theta from arccos of the trace and divides by sin(theta) of that "
-    "theta; for angles pi - d with 1e-4 < d < ~1e-2 (just outside the near-pi branch) the "
-    "relative error of sin(theta) is eps/d^2, so |w| is off by up to 4e-8 rad (scipy: 1e-15)",
-)
 def test_log_near_pi_keeps_full_precision():
     errors = []
     for d in (1.01e-4, 1.5e-4, 5e-4):
@@ -180,12 +173,6 @@ GIMBAL_LOCKED = [
 ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: euler_xyz at exact gimbal lock (R[0,2] = +-1 with R[1,2] = R[2,2] = R[0,0] = "
-    "R[0,1] = 0) returns a = c = atan2(0, 0) = 0, which does not reproduce R (error up to 2); "
-    "it should fix a = 0 and take c from R[1,0], R[1,1]",
-)
 @pytest.mark.parametrize("r", GIMBAL_LOCKED, ids=["cyclic", "flip", "neg"])
 def test_euler_xyz_at_exact_gimbal_lock(r):
     assert np.linalg.det(r) == pytest.approx(1.0)
@@ -211,11 +198,6 @@ def test_rpy_round_trip_matrix(r):
     np.testing.assert_allclose(fr.rpy_matrix(fr.matrix_rpy(r)), r, atol=1e-7)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: matrix_rpy at exact gimbal lock (R[2,0] = +-1 with zeros in R[0,0], R[1,0], "
-    "R[2,1], R[2,2]) returns roll = yaw = atan2(0, 0) = 0, which does not reproduce R",
-)
 def test_matrix_rpy_at_exact_gimbal_lock():
     r = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])  # pitch = -90 deg
     assert np.linalg.det(r) == pytest.approx(1.0)
