@@ -21,7 +21,8 @@ import asyncio
 import enum
 import logging
 import math
-from collections.abc import Awaitable, Callable, Sequence
+import time
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -106,6 +107,7 @@ class Engine:
         step_hook: Callable[[Step], None] | None = None,
         identify: bool = True,
         also_stop: Sequence[Stoppable] = (),
+        completed: Mapping[str, Sweep] | None = None,
     ) -> None:
         self.robot, self.tracker, self.resolved = robot, tracker, resolved
         self.plan = resolved.plan
@@ -115,6 +117,10 @@ class Engine:
         self.step_hook = step_hook
         self.identify = identify
         self.stoppables: tuple[Stoppable, ...] = (robot, *also_stop)
+        self.completed = dict(completed or {})  # sweeps measured by an earlier, interrupted run
+        self._passes: dict[str, int] = {}
+        self._t0: float | None = None
+        self._measured_here = 0
         self.state = JobState.QUEUED
         self.reason: str | None = None
         self.current: Step | None = None
@@ -174,8 +180,14 @@ class Engine:
             self._set(JobState.RUNNING)
         try:
             await self._verify_robot()
+            self._t0 = time.monotonic()
             for task in self.resolved.tasks:
+                if task.id in self.completed:
+                    sweeps[task.set].append(self.completed[task.id])
+                    self.done += 1
+                    continue
                 sweep = await self._run_task(task)
+                self._measured_here += 1
                 if sweep is None:
                     skipped.append(task.id)
                 else:
@@ -280,7 +292,25 @@ class Engine:
                     self.sink.emit("skipped", {"sweep": task.id, "set": task.set, "reason": str(exc)})
                     return None
 
+    def progress(self) -> dict[str, Any]:
+        """Sweeps done out of the total, the current sweep and point, and an ETA (s, wall time)."""
+        step = self.current
+        points = self.plan.sweep.points
+        eta = None
+        if self._t0 is not None and self._measured_here:
+            per = (time.monotonic() - self._t0) / self._measured_here
+            eta = per * (self.total - self.done)
+        return {
+            "done": self.done,
+            "total": self.total,
+            "sweep": step.sweep_id if step else None,
+            "point": step.point if step else None,
+            "points_per_sweep": points,
+            "eta_s": eta,
+        }
+
     async def _measure_sweep(self, task: SweepTask, attempt: int) -> Sweep:
+        self._passes[task.id] = run = self._passes.get(task.id, 0) + 1
         joints: list[tuple[float, ...]] = []
         xyz: list[tuple[float, float, float]] = []
         for step in sweep_steps(task.id, task.targets_deg, self.plan.settle_s):
@@ -301,6 +331,7 @@ class Engine:
                         "set": task.set,
                         "point": step.point,
                         "attempt": attempt,
+                        "pass": run,
                         "joints_deg": list(q),
                         "xyz_mm": list(p),
                     },
@@ -316,6 +347,7 @@ class Engine:
                     {
                         "sweep": task.id,
                         "set": task.set,
+                        "pass": run,
                         "joints_deg": list(np.degrees(sweep.joints[0])),
                         "position_mm": fits.poses[0, :3, 3].tolist(),
                         "rotation": fits.poses[0, :3, :3].tolist(),
