@@ -28,9 +28,7 @@ rotations = unit_quat.map(lambda q: Rotation.from_quat(q).as_matrix())
 
 def rotvec(max_angle: float):
     """Rotation vectors with a uniformly drawn angle up to ``max_angle`` about any axis."""
-    axis = arrays(float, 3, elements=st.floats(-1, 1, allow_nan=False)).filter(
-        lambda a: np.linalg.norm(a) > 1e-3
-    )
+    axis = arrays(float, 3, elements=st.floats(-1, 1, allow_nan=False)).filter(lambda a: np.linalg.norm(a) > 1e-3)
     return st.tuples(axis, st.floats(0.0, max_angle)).map(lambda t: t[0] / np.linalg.norm(t[0]) * t[1])
 
 
@@ -90,8 +88,7 @@ def test_log_exp_round_trip_small_angles_precise(w):
 def test_exp_log_round_trip(r):
     w = fr.log_so3(r)
     assert np.linalg.norm(w) <= np.pi + 1e-12
-    # 1e-7, not 1e-12: the precision bug of test_log_near_pi_keeps_full_precision.
-    np.testing.assert_allclose(fr.exp_so3(w), r, atol=1e-7)
+    np.testing.assert_allclose(fr.exp_so3(w), r, atol=1e-12)
 
 
 @given(rotvec(1e-3), st.sampled_from([0, 1, 2]))
@@ -101,7 +98,7 @@ def test_log_near_pi(dw, axis):
     w[axis] = np.pi
     r = fr.exp_so3(w) @ fr.exp_so3(dw)
     back = fr.log_so3(r)
-    np.testing.assert_allclose(fr.exp_so3(back), r, atol=1e-7)
+    np.testing.assert_allclose(fr.exp_so3(back), r, atol=1e-12)
     batch = fr.log_so3(np.stack([r, np.eye(3), r]))
     np.testing.assert_allclose(batch[0], back, atol=1e-12)
     np.testing.assert_allclose(batch[1], 0.0, atol=1e-15)
@@ -156,12 +153,37 @@ def test_euler_xyz_round_trip_angles(a, b, c):
 
 @given(rotations)
 def test_euler_xyz_round_trip_matrix(r):
-    # Exactly at gimbal lock see test_euler_xyz_at_exact_gimbal_lock. Close to it the angles are
-    # ill-conditioned and any atan2/arcsin decomposition reproduces R only to ~sqrt(eps).
-    assume(abs(r[0, 2]) < 1.0)
+    # Away from gimbal lock; at it and near it see the gimbal-lock tests below.
+    assume(np.hypot(r[1, 2], r[2, 2]) > 1e-6)
     e = fr.euler_xyz(r)
     assert -np.pi / 2 <= e[1] <= np.pi / 2
-    np.testing.assert_allclose(fr.from_euler_xyz(e), r, atol=1e-7)
+    np.testing.assert_allclose(fr.from_euler_xyz(e), r, atol=1e-9)
+
+
+def _near_lock(to_matrix, eps_list=(3e-12, 1e-11, 1e-10, 1e-9)):
+    """Worst round-trip error of rotations with the middle angle within eps of +-90 deg."""
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for eps in eps_list:
+        for _ in range(50):
+            a, c = rng.uniform(-np.pi, np.pi, 2)
+            worst = max(worst, to_matrix(a, rng.choice([-1.0, 1.0]) * (np.pi / 2 - eps), c))
+    return worst
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: euler_xyz near (not at) gimbal lock: with 1e-12 < cos(b) < ~1e-8 it takes a and c "
+    "from atan2 of entries of size cos(b), so from_euler_xyz(euler_xyz(R)) misses R by up to "
+    "3e-5 (0.002 deg); taking c from Rx(a)^T R (c = atan2(cos a R10 + sin a R20, cos a R11 + "
+    "sin a R21)) and b = atan2(R02, hypot(R00, R01)) is exact to 1e-15 everywhere",
+)
+def test_euler_xyz_round_trip_near_gimbal_lock():
+    def err(a, b, c):
+        r = Rotation.from_euler("XYZ", [a, b, c]).as_matrix()
+        return np.abs(fr.from_euler_xyz(fr.euler_xyz(r)) - r).max()
+
+    assert _near_lock(err) < 1e-12
 
 
 GIMBAL_LOCKED = [
@@ -187,15 +209,26 @@ def test_rpy_matrix_is_rz_ry_rx(roll, pitch, yaw):
 
 @given(angle, st.floats(-np.pi / 2 + 1e-4, np.pi / 2 - 1e-4), angle)
 def test_rpy_round_trip_angles(roll, pitch, yaw):
-    np.testing.assert_allclose(
-        fr.matrix_rpy(fr.rpy_matrix([roll, pitch, yaw])), [roll, pitch, yaw], atol=1e-10
-    )
+    np.testing.assert_allclose(fr.matrix_rpy(fr.rpy_matrix([roll, pitch, yaw])), [roll, pitch, yaw], atol=1e-10)
 
 
 @given(rotations)
 def test_rpy_round_trip_matrix(r):
-    assume(abs(r[2, 0]) < 1.0)  # exact gimbal lock: test_matrix_rpy_at_exact_gimbal_lock
-    np.testing.assert_allclose(fr.rpy_matrix(fr.matrix_rpy(r)), r, atol=1e-7)
+    assume(np.hypot(r[2, 1], r[2, 2]) > 1e-6)  # gimbal lock: the tests below
+    np.testing.assert_allclose(fr.rpy_matrix(fr.matrix_rpy(r)), r, atol=1e-9)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: matrix_rpy near (not at) gimbal lock, 1e-12 < cos(pitch) < ~1e-8: round trip "
+    "misses R by up to 3e-5, as euler_xyz does",
+)
+def test_matrix_rpy_round_trip_near_gimbal_lock():
+    def err(roll, pitch, yaw):
+        r = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+        return np.abs(fr.rpy_matrix(fr.matrix_rpy(r)) - r).max()
+
+    assert _near_lock(err) < 1e-12
 
 
 def test_matrix_rpy_at_exact_gimbal_lock():
