@@ -194,6 +194,41 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.api.app import create_app
+    from service.settings import UnsafeSettings, check_safe, load_settings
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    try:
+        settings = load_settings(args.config, **overrides)
+        check_safe(settings)
+        app = create_app(settings)
+    except (FileNotFoundError, UnsafeSettings, ValueError) as exc:
+        raise UsageError(str(exc).splitlines()[0]) from None
+    print(
+        f"arcpose serving cell {settings.cell!r} on http://{settings.host}:{settings.port} "
+        f"({'simulated cell' if settings.simulated else 'real devices'}, database {settings.database_url})"
+    )
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=10)
+    return 0
+
+
+def openapi_document() -> dict:
+    """The app's OpenAPI document (built with default settings; no devices are touched)."""
+    from service.api.app import create_app
+    from service.settings import Settings
+
+    return create_app(Settings()).openapi()
+
+
+def cmd_openapi(args: argparse.Namespace) -> int:
+    formats.write_json(args.output, openapi_document())
+    print(f"wrote {args.output}")
+    return 0
+
+
 def cmd_example(args: argparse.Namespace) -> int:
     out = Path(args.out)
     for src in sorted(EXAMPLES.glob("*.json")):
@@ -266,6 +301,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--speed", type=float, default=30.0, help="joint speed for the motion-time order, deg/s")
     pl.add_argument("--seed", type=int, default=0, help="seed of the candidate pool")
     pl.set_defaults(func=cmd_plan)
+
+    sv = sub.add_parser("serve", help="run the REST service for one cell")
+    sv.add_argument("--config", help="cell config (TOML); then ARCPOSE_* environment variables")
+    sv.add_argument("--host", help="bind address (default 127.0.0.1)")
+    sv.add_argument("--port", type=int, help="port (default 8000)")
+    sv.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    sv.set_defaults(func=cmd_serve)
+
+    oa = sub.add_parser("openapi", help="export the service's OpenAPI document")
+    oa.add_argument(
+        "-o", "--output", default="openapi/openapi.json", help="file to write (default openapi/openapi.json)"
+    )
+    oa.set_defaults(func=cmd_openapi)
 
     e = sub.add_parser("example", help="write the shipped example files (simulated HA-06 sweeps)")
     e.add_argument("-o", "--out", default="arcpose-example", help="folder to write (default arcpose-example)")

@@ -108,6 +108,7 @@ class Engine:
         identify: bool = True,
         also_stop: Sequence[Stoppable] = (),
         completed: Mapping[str, Sweep] | None = None,
+        on_calibrated: Callable[[Calibration], Awaitable[None]] | None = None,
     ) -> None:
         self.robot, self.tracker, self.resolved = robot, tracker, resolved
         self.plan = resolved.plan
@@ -117,6 +118,7 @@ class Engine:
         self.step_hook = step_hook
         self.identify = identify
         self.stoppables: tuple[Stoppable, ...] = (robot, *also_stop)
+        self.on_calibrated = on_calibrated  # stores the result before the run reports success
         self.completed = dict(completed or {})  # sweeps measured by an earlier, interrupted run
         self._passes: dict[str, int] = {}
         self._t0: float | None = None
@@ -196,13 +198,21 @@ class Engine:
             await self._stop_all()
             if self.identify:
                 calibration = self._identify(sweeps)
+                if self.on_calibrated is not None:
+                    await self.on_calibrated(calibration)
             self._set(JobState.SUCCEEDED)
         except Cancelled:
             self._set(JobState.CANCELLED, "cancelled by request")
         except (DeviceError, InputError, SweepFailed, ValueError) as exc:
             error = f"{type(exc).__name__}: {exc}"
             self._set(JobState.FAILED, error)
-        except BaseException as exc:  # also CancelledError of the task running us
+        except asyncio.CancelledError:
+            # The task running us was cancelled: the service is shutting down mid-job. The robot
+            # is stopped below; the job is left interrupted, for an operator to resume.
+            error = "the service stopped during the job"
+            self._set(JobState.INTERRUPTED, error)
+            raise
+        except BaseException as exc:
             error = f"{type(exc).__name__}: {exc}"
             self._set(JobState.FAILED, error)
             raise

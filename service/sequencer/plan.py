@@ -129,11 +129,18 @@ def resolve(
     model = plan.model()
     spec = plan.sweep.spec()
     report: dict[str, Any] = {}
+    explicit_val = plan.validation_deg is not None
+    val = np.radians(np.array(plan.validation_deg or [], dtype=float)).reshape(-1, model.n_joints)
     if plan.configurations_deg is not None:
-        cal = np.radians(np.array(plan.configurations_deg, dtype=float))
-        val = np.radians(np.array(plan.validation_deg or [], dtype=float)).reshape(-1, model.n_joints)
+        cal = np.radians(np.array(plan.configurations_deg, dtype=float)).reshape(-1, model.n_joints)
+        if plan.auto is not None and plan.auto.validation_count and not explicit_val:
+            val = random_configurations(model, plan.auto, spec, tracker_at_mm, plan.auto.validation_count)
     elif plan.auto is not None:
-        cal, val, report = auto_configurations(model, plan.auto, spec, tracker_at_mm, start_deg, plan.speed_deg_s)
+        cal, planned_val, report = auto_configurations(
+            model, plan.auto, spec, tracker_at_mm, start_deg, plan.speed_deg_s
+        )
+        if not explicit_val:
+            val = planned_val
     else:
         raise InputError("plan", "give configurations_deg or auto")
     for name, configs in (("configurations_deg", cal), ("validation_deg", val)):
@@ -141,6 +148,26 @@ def resolve(
             check_joints(model, planning.sweep_joints(configs, spec).reshape(-1, model.n_joints), name)
     tasks = _tasks("calibration", "Q1", cal, spec) + _tasks("validation", "Q2", val, spec)
     return ResolvedPlan(plan, model, tasks, report)
+
+
+def _view(auto: AutoPlan, tracker_at_mm: tuple[float, float, float] | None) -> planning.View:
+    at = auto.tracker_at_mm or tracker_at_mm
+    if at is None:
+        raise InputError("auto.tracker_at_mm", "the tracker's position is needed for line of sight")
+    half = max(auto.half_angle_deg - auto.view_margin_deg, 1.0)
+    return planning.View(tuple(float(v) for v in at), math.radians(half))
+
+
+def random_configurations(
+    model: RobotModel,
+    auto: AutoPlan,
+    spec: planning.SweepSpec,
+    tracker_at_mm: tuple[float, float, float] | None,
+    count: int,
+) -> np.ndarray:
+    """``count`` random feasible configurations (rad), e.g. a validation set."""
+    rng = np.random.default_rng([auto.seed, 1])
+    return planning.candidates(model, count, spec, _view(auto, tracker_at_mm), rng)
 
 
 def auto_configurations(
@@ -152,12 +179,8 @@ def auto_configurations(
     speed_deg_s: float,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Planned calibration configurations and random validation ones (rad), with a report."""
-    at = auto.tracker_at_mm or tracker_at_mm
-    if at is None:
-        raise InputError("auto.tracker_at_mm", "the tracker's position is needed for line of sight")
     rng = np.random.default_rng(auto.seed)
-    half = max(auto.half_angle_deg - auto.view_margin_deg, 1.0)
-    view = planning.View(tuple(float(v) for v in at), math.radians(half))
+    view = _view(auto, tracker_at_mm)
     pool = planning.candidates(model, auto.pool + auto.validation_count, spec, view, rng)
     pool, val = pool[: auto.pool], pool[auto.pool :]
     sel = planning.select(model, pool, auto.count, spec, auto.index)

@@ -1,0 +1,134 @@
+"""``create_app(settings)``: the FastAPI app, with a lifespan that owns the devices, the runner and
+the database. Nothing is created at import time."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import PlainTextResponse, Response
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.api import problems
+from service.api.deps import Context, Reader
+from service.api.routes import health, jobs, offline
+from service.devices import build_cell
+from service.jobs import CellRunner
+from service.metrics import Metrics
+from service.settings import Settings, check_safe
+from service.store import Store
+
+VERSION = "0.1.0"
+
+
+class BodyLimit:
+    """Answer 413 to a request body larger than ``limit`` bytes, declared or streamed."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            await self._reject(scope, receive, send)
+            return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await self._reject(scope, receive, send)
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
+        req = Request(scope, receive)
+        resp = problems.problem_response(req, 413, f"the request body is over {self.limit} bytes")
+        await resp(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The app for one cell. Refuses unsafe settings (real devices or a public address without tokens)."""
+    check_safe(settings)
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = Store(settings.database_url)
+        cell = build_cell(settings)
+        await cell.connect(settings.device_timeout_s)
+        runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics)
+        app.state.ctx = Context(settings, store, cell, runner, metrics)
+        await runner.start()
+        try:
+            yield
+        finally:
+            await runner.shutdown()
+            await cell.close(settings.device_timeout_s)
+            store.close()
+
+    app = FastAPI(
+        title="arcpose",
+        version=VERSION,
+        lifespan=lifespan,
+        description="Full-pose robot calibration with the circle-point method. Units: mm and degrees.",
+    )
+    problems.install(app)
+    app.include_router(health.router)
+    app.include_router(jobs.router)
+    app.include_router(offline.router)
+
+    @app.get("/metrics", response_class=PlainTextResponse, tags=["metrics"])
+    def prometheus(request: Request, _: Reader) -> Response:
+        """Prometheus metrics, prefixed ``arcpose_``."""
+        ctx: Context = request.app.state.ctx
+        for state, count in _job_counts(ctx).items():
+            metrics.jobs.labels(state).set(count)
+        for name, dev in (("robot", ctx.cell.robot), ("tracker", ctx.cell.tracker)):
+            metrics.up.labels(name).set(1.0 if dev.state.value in ("ready", "moving", "busy") else 0.0)
+        return Response(metrics.render(), media_type="text/plain; version=0.0.4")
+
+    @app.middleware("http")
+    async def measure(request: Request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        metrics.requests.labels(request.method, path, str(response.status_code)).inc()
+        metrics.latency.labels(path).observe(time.perf_counter() - t0)
+        return response
+
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
+        )
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+    return app
+
+
+def _job_counts(ctx: Context) -> dict[str, int]:
+    from service.sequencer.engine import JobState
+
+    return {s.value: ctx.store.list_jobs(state=s.value, limit=1)[1] for s in JobState}

@@ -1,0 +1,80 @@
+"""Liveness, readiness, the cell and its robot models."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+
+from drivers.interfaces import RobotState, TrackerState
+from metrology.robot import builtin_models, model_to_dict
+from service.api.deps import Ctx, Reader
+from service.api.problems import Problem
+from service.api.schemas import CellOut, DeviceOut, Health, Ready, RobotList, RobotSummary
+
+router = APIRouter(prefix="/v1", tags=["cell"])
+
+
+@router.get("/health", response_model=Health)
+def health() -> Health:
+    """Liveness: the process answers. Needs no token."""
+    return Health()
+
+
+@router.get("/ready", response_model=Ready, responses={503: {"model": Ready}})
+def ready(ctx: Ctx, _: Reader):
+    """Readiness: the database answers and both devices are connected and not faulted."""
+    try:
+        db = ctx.store.ping()
+    except Exception:  # noqa: BLE001 - not ready is the answer
+        db = False
+    d = ctx.cell.describe()
+    robot_ok = ctx.cell.robot.state in (RobotState.READY, RobotState.MOVING)
+    tracker_ok = ctx.cell.tracker.state not in (TrackerState.DISCONNECTED, TrackerState.NOT_READY)
+    body = Ready(
+        ready=db and robot_ok and tracker_ok,
+        database=db,
+        robot=DeviceOut(**d["robot"]),
+        tracker=DeviceOut(**d["tracker"]),
+    )
+    return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
+
+
+@router.get("/cell", response_model=CellOut)
+def cell(ctx: Ctx, _: Reader) -> CellOut:
+    """The devices and their states, the robot model and the current job."""
+    d = ctx.cell.describe()
+    current = ctx.runner.current[0] if ctx.runner.current else None
+    return CellOut(
+        name=d["name"],
+        robot=DeviceOut(**d["robot"]),
+        tracker=DeviceOut(**d["tracker"]),
+        tracker_at_mm=d["tracker_at_mm"],
+        model=model_to_dict(ctx.cell.model),
+        current_job=current,
+    )
+
+
+def _robots(ctx: Ctx) -> dict:
+    models = dict(builtin_models())
+    models[ctx.cell.model.name] = ctx.cell.model
+    return models
+
+
+@router.get("/robots", response_model=RobotList)
+def robots(ctx: Ctx, _: Reader) -> RobotList:
+    """The built-in robot models and the cell's own."""
+    return RobotList(
+        items=[
+            RobotSummary(name=k, joints=m.n_joints, cell=k == ctx.cell.model.name)
+            for k, m in sorted(_robots(ctx).items())
+        ]
+    )
+
+
+@router.get("/robots/{name}", response_model=dict)
+def robot(name: str, ctx: Ctx, _: Reader) -> dict:
+    """One robot model as an ``arcpose.robot/1`` document."""
+    models = _robots(ctx)
+    if name not in models:
+        raise Problem(404, f"no robot model {name!r}")
+    return model_to_dict(models[name])

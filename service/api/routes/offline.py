@@ -1,0 +1,98 @@
+"""Offline work, no hardware: fits, calibrations, stored models and predictions."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Body, Query
+from fastapi.concurrency import run_in_threadpool
+
+from metrology.calibration import calibrate, fit_sweeps
+from metrology.errors import InputError
+from metrology.robot import RobotModel, builtin_model, check_joints, model_from_dict
+from service import formats
+from service.api.deps import Ctx, Reader
+from service.api.problems import Problem
+from service.api.schemas import CalibrationOut, ModelOut, ModelPage, PosesDoc
+
+router = APIRouter(prefix="/v1", tags=["offline"])
+
+
+def _robot(value: Any) -> RobotModel:
+    if isinstance(value, str):
+        try:
+            return builtin_model(value)
+        except KeyError as exc:
+            raise InputError("robot", str(exc).strip('"')) from None
+    if isinstance(value, dict):
+        return model_from_dict(value)
+    raise InputError("robot", "must be a built-in name or an arcpose.robot/1 document")
+
+
+@router.post("/fits", response_model=PosesDoc)
+async def fits(
+    ctx: Ctx,
+    _: Reader,
+    doc: dict[str, Any] = Body(..., description="arcpose.sweeps/1"),
+    method: str = Query("ml", pattern="^(ml|paper)$"),
+) -> dict:
+    """Fit {E} poses to sweeps: ``arcpose.sweeps/1`` in, ``arcpose.poses/1`` out."""
+    _, sweeps = formats.sweeps_from_dict(doc)
+    result = await run_in_threadpool(fit_sweeps, sweeps, method)
+    return formats.poses_to_dict(result)
+
+
+@router.post("/calibrations", response_model=CalibrationOut, status_code=201)
+async def calibrations(
+    ctx: Ctx,
+    _: Reader,
+    doc: dict[str, Any] = Body(
+        ...,
+        description="arcpose.sweeps/1, with robot a built-in name or an inline arcpose.robot/1 document, "
+        "and an optional validation sweeps document",
+    ),
+) -> CalibrationOut:
+    """Calibrate from sweeps; the calibrated model is stored."""
+    model = _robot(doc.get("robot"))
+    _, sweeps = formats.sweeps_from_dict({**doc, "robot": None})
+    validation = None
+    if doc.get("validation") is not None:
+        try:
+            _, validation = formats.sweeps_from_dict(doc["validation"])
+        except InputError as exc:
+            raise InputError(f"validation.{exc.where}", exc.message) from None
+    cal = await run_in_threadpool(calibrate, model, sweeps, validation)
+    report = formats.report_dict(cal)
+    model_doc = formats.calibrated_model_dict(cal)
+    model_id = await run_in_threadpool(ctx.store.add_model, model_doc, "calibration", cal.statistics)
+    return CalibrationOut(model_id=model_id, model=model_doc, statistics=cal.statistics, report=report)
+
+
+@router.get("/models", response_model=ModelPage)
+def models(ctx: Ctx, _: Reader, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)) -> ModelPage:
+    """Stored (calibrated) models, newest first."""
+    items, total = ctx.store.list_models(limit, offset)
+    return ModelPage(items=[ModelOut(**m) for m in items], total=total, limit=limit, offset=offset)
+
+
+def _model(ctx: Ctx, model_id: str) -> dict:
+    m = ctx.store.get_model(model_id)
+    if m is None:
+        raise Problem(404, f"no model {model_id!r}")
+    return m
+
+
+@router.get("/models/{model_id}", response_model=ModelOut)
+def model(model_id: str, ctx: Ctx, _: Reader) -> ModelOut:
+    return ModelOut(**_model(ctx, model_id))
+
+
+@router.post("/models/{model_id}/predict", response_model=PosesDoc)
+def predict(
+    model_id: str, ctx: Ctx, _: Reader, doc: dict[str, Any] = Body(..., description="arcpose.joints/1")
+) -> dict:
+    """Poses of {E} in {S} predicted by a stored model: ``arcpose.joints/1`` in, ``arcpose.poses/1`` out."""
+    m = model_from_dict(_model(ctx, model_id)["model"])
+    q = formats.joints_from_dict(doc)
+    check_joints(m, q, "joints_deg")
+    return formats.predicted_poses_to_dict(m, q)

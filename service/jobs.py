@@ -1,0 +1,273 @@
+"""Measuring jobs: the request schema, and the cell runner that claims and runs them durably.
+
+Every engine event is committed to the store before anyone is told of it (SSE readers are woken
+only after the commit). After a crash the cell's active jobs become ``interrupted``; nothing
+moves until an operator resumes one, which continues from its first unfinished configuration.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from metrology.calibration import Calibration
+from metrology.robot import model_to_dict
+from metrology.sweep import Sweep
+from service import formats
+from service.devices import Cell
+from service.sequencer.engine import Engine, JobState
+from service.sequencer.plan import AutoPlan, Plan, ResolvedPlan, SweepPlan, SweepTask, TolerancePlan, resolve
+from service.store import Store
+
+log = logging.getLogger(__name__)
+
+
+class PlannedSet(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    count: int = Field(ge=3, le=2000)
+    seed: int = 0
+    index: Literal["O1", "O3", "O4"] = "O1"
+    pool: int = Field(600, ge=10, le=20000)
+
+
+class Configurations(BaseModel):
+    """Either ``planned`` (the planner chooses) or ``joints_deg`` (first point of each sweep)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    planned: PlannedSet | None = None
+    joints_deg: list[list[float]] | None = Field(None, min_length=1, max_length=2000)
+
+    @model_validator(mode="after")
+    def _one(self) -> Configurations:
+        if (self.planned is None) == (self.joints_deg is None):
+            raise ValueError("give exactly one of planned or joints_deg")
+        return self
+
+
+class JobRequest(BaseModel):
+    """The body of ``POST /v1/jobs``; more fields are allowed and kept with the job."""
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    robot: str
+    configurations: Configurations
+    validation: Configurations | None = None
+    sweep: SweepPlan = SweepPlan()
+    settle_s: float = Field(0.2, ge=0.0, le=60.0)
+    speed_deg_s: float = Field(30.0, gt=0.0, le=360.0)
+    measure_retries: int = Field(3, ge=0, le=20)
+    sweep_retries: int = Field(2, ge=0, le=10)
+    tolerances: TolerancePlan = TolerancePlan()
+    identification: Literal["points", "poses"] = "points"
+    joint_noise_deg: float = Field(0.0, ge=0.0, le=1.0)
+
+    def body_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+
+    def plan(self, model_dict: dict[str, Any]) -> Plan:
+        """The sequencer plan, with the cell's own robot model (limits always come from the cell)."""
+        cal, val = self.configurations, self.validation
+        auto = None
+        planned = cal.planned or (val.planned if val is not None else None)
+        if planned is not None:
+            auto = AutoPlan(
+                count=cal.planned.count if cal.planned else 3,
+                validation_count=val.planned.count if val is not None and val.planned else 0,
+                seed=planned.seed,
+                index=planned.index,
+                pool=max(planned.pool, planned.count),
+            )
+        return Plan(
+            robot=model_dict,
+            configurations_deg=cal.joints_deg,
+            auto=auto,
+            validation_deg=val.joints_deg if val is not None else None,
+            sweep=self.sweep,
+            settle_s=self.settle_s,
+            speed_deg_s=self.speed_deg_s,
+            measure_retries=self.measure_retries,
+            sweep_retries=self.sweep_retries,
+            tolerances=self.tolerances,
+            identification=self.identification,
+            joint_noise_deg=self.joint_noise_deg,
+        )
+
+
+def tasks_to_json(tasks: list[SweepTask]) -> list[dict[str, Any]]:
+    return [{"set": t.set, "id": t.id, "targets_deg": t.targets_deg.tolist()} for t in tasks]
+
+
+def tasks_from_json(rows: list[dict[str, Any]]) -> list[SweepTask]:
+    return [SweepTask(r["set"], r["id"], np.array(r["targets_deg"], dtype=float)) for r in rows]
+
+
+class Notifier:
+    """Wakes SSE readers of a job after its events are committed."""
+
+    def __init__(self) -> None:
+        self._waiters: dict[str, set[asyncio.Event]] = {}
+
+    def notify(self, job_id: str) -> None:
+        for ev in self._waiters.pop(job_id, set()):
+            ev.set()
+
+    async def wait(self, job_id: str, timeout_s: float) -> None:
+        ev = asyncio.Event()
+        self._waiters.setdefault(job_id, set()).add(ev)
+        try:
+            await asyncio.wait_for(ev.wait(), timeout_s)
+        except TimeoutError:
+            pass
+        finally:
+            waiters = self._waiters.get(job_id)
+            if waiters is not None:
+                waiters.discard(ev)
+
+
+class StoreSink:
+    """Engine events into the store (committed), then a wake-up for readers."""
+
+    def __init__(self, store: Store, job_id: str, notifier: Notifier, metrics: Any = None) -> None:
+        self.store, self.job_id, self.notifier, self.metrics = store, job_id, notifier, metrics
+        self.engine: Engine | None = None
+        self.last_event_id = 0
+
+    def emit(self, kind: str, data: dict[str, Any]) -> None:
+        progress = self.engine.progress() if self.engine is not None else None
+        if progress is not None and kind == "checkpoint":
+            progress["done"] = data["done"]  # the sweep just finished counts
+        if kind == "state":
+            eid = self.store.set_state(
+                self.job_id,
+                data["state"],
+                error=data.get("reason") if data["state"] in ("failed", "interrupted") else None,
+                reason=data.get("reason"),
+            )
+        else:
+            eid = self.store.record(self.job_id, kind, data, progress if kind in ("point", "checkpoint") else None)
+        if self.metrics is not None:
+            self.metrics.event(kind, data)
+        if eid is not None:
+            self.last_event_id = eid
+        self.notifier.notify(self.job_id)
+
+
+def _sweeps_from_store(rows: list[dict[str, Any]]) -> dict[str, Sweep]:
+    return {r["sweep"]: Sweep(r["sweep"], np.radians(np.array(r["joints_deg"])), np.array(r["xyz_mm"])) for r in rows}
+
+
+class CellRunner:
+    """Claims this cell's queued jobs one at a time and runs them on the cell's devices."""
+
+    def __init__(
+        self, store: Store, cell: Cell, data_dir: Path, device_timeout_s: float = 5.0, metrics: Any = None
+    ) -> None:
+        self.store, self.cell, self.data_dir = store, cell, Path(data_dir)
+        self.device_timeout_s = device_timeout_s
+        self.metrics = metrics
+        self.notifier = Notifier()
+        self.current: tuple[str, Engine] | None = None
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task | None = None
+        self._closing = False
+        self.interrupted_at_start: list[str] = []
+
+    async def start(self) -> None:
+        self.interrupted_at_start = await asyncio.to_thread(self.store.mark_interrupted, self.cell.name)
+        if self.interrupted_at_start:
+            log.warning("jobs interrupted by the last shutdown: %s (resume them by hand)", self.interrupted_at_start)
+        self._task = asyncio.create_task(self._loop(), name=f"cell-runner-{self.cell.name}")
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    async def shutdown(self) -> None:
+        """Stop claiming; a running job is cancelled (the robot stops) and left interrupted."""
+        self._closing = True
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+
+    async def _loop(self) -> None:
+        while not self._closing:
+            job = await asyncio.to_thread(self.store.claim_next, self.cell.name)
+            if job is None:
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(self._wake.wait(), 1.0)
+                except TimeoutError:
+                    pass
+                continue
+            try:
+                await self._run(job)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a job's failure must not stop the cell
+                log.exception("job %s failed outside the engine", job["id"])
+                await asyncio.to_thread(self.store.set_state, job["id"], "failed", f"{type(exc).__name__}: {exc}")
+                self.notifier.notify(job["id"])
+
+    def _resolve(self, job: dict[str, Any]) -> ResolvedPlan:
+        plan = Plan.model_validate(job["plan"])
+        stored = self.store.job_tasks(job["id"])
+        if stored:
+            return ResolvedPlan(plan, plan.model(), tasks_from_json(stored), {})
+        start = None
+        resolved = resolve(plan, self.cell.tracker_at_mm, start)
+        self.store.set_tasks(job["id"], tasks_to_json(resolved.tasks))
+        return resolved
+
+    async def _run(self, job: dict[str, Any]) -> None:
+        job_id = job["id"]
+        resolved = await asyncio.to_thread(self._resolve, job)
+        completed = _sweeps_from_store(await asyncio.to_thread(self.store.completed_sweeps, job_id))
+        sink = StoreSink(self.store, job_id, self.notifier, self.metrics)
+
+        async def save(cal: Calibration) -> None:
+            await asyncio.to_thread(self._save_result, job_id, cal)
+
+        engine = Engine(
+            self.cell.robot,
+            self.cell.tracker,
+            resolved,
+            sink,
+            sleep=self.cell.sleep,
+            device_timeout_s=self.device_timeout_s,
+            completed=completed,
+            on_calibrated=save,
+        )
+        engine.state = JobState.RUNNING  # claimed as running in the store
+        sink.engine = engine
+        self.current = (job_id, engine)
+        try:
+            await engine.run()
+        finally:
+            self.current = None
+            self.notifier.notify(job_id)
+
+    def _save_result(self, job_id: str, cal: Calibration) -> None:
+        from service.plots import error_plots
+
+        report = formats.report_dict(cal)
+        model = model_to_dict(cal.after)
+        model_id = self.store.add_model(model, source=f"job:{job_id}", statistics=cal.statistics)
+        folder = self.data_dir / "jobs" / job_id
+        formats.write_json(folder / "report.json", report)
+        formats.write_json(folder / "model_calibrated.json", model)
+        formats.write_json(folder / "poses_calibration.json", formats.poses_to_dict(cal.fits, cal.sigma_mm))
+        if cal.validation_fits is not None:
+            formats.write_json(
+                folder / "poses_validation.json", formats.poses_to_dict(cal.validation_fits, cal.sigma_mm)
+            )
+        error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, folder / "plots")
+        self.store.save_result(job_id, {"report": report, "model": model}, model_id)
+
+    # -- control from the API ----------------------------------------------------------------
+    def engine_for(self, job_id: str) -> Engine | None:
+        return self.current[1] if self.current is not None and self.current[0] == job_id else None

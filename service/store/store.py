@@ -1,0 +1,416 @@
+"""The job store: SQLAlchemy 2 on SQLite (embedded default) or PostgreSQL (a plant).
+
+Every method is one transaction, committed before it returns, so whatever the caller then
+acknowledges (an event, an HTTP answer) is on disk. SQLite runs in WAL mode with
+``synchronous=FULL``. Jobs are claimed per cell atomically (``FOR UPDATE SKIP LOCKED`` on
+PostgreSQL), and a partial unique index allows at most one active motion job per cell.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import create_engine, event, func, select, text, update
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.store.models import ACTIVE_STATES, Audit, Event, Job, Model, Point, Pose, Result
+
+MIGRATIONS = Path(__file__).parent / "migrations"
+TERMINAL_STATES = ("cancelled", "failed", "succeeded", "interrupted")
+
+
+class IdempotencyConflict(Exception):
+    """The idempotency key was used before with a different request body."""
+
+
+class ActiveJobExists(Exception):
+    """The cell already has an active motion job."""
+
+
+def now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _iso(t: datetime | None) -> str | None:
+    if t is None:
+        return None
+    if t.tzinfo is None:  # SQLite drops the zone; everything is stored in UTC
+        t = t.replace(tzinfo=UTC)
+    return t.isoformat()
+
+
+def job_dict(j: Job) -> dict[str, Any]:
+    return {
+        "id": j.id,
+        "cell": j.cell,
+        "robot": j.robot,
+        "state": j.state,
+        "plan": j.plan,
+        "progress": j.progress or {},
+        "error": j.error,
+        "created_by": j.created_by,
+        "created_at": _iso(j.created_at),
+        "updated_at": _iso(j.updated_at),
+        "started_at": _iso(j.started_at),
+        "finished_at": _iso(j.finished_at),
+        "model_id": j.model_id,
+    }
+
+
+def _sqlite_pragmas(dbapi_conn, _record) -> None:
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA synchronous=FULL")
+    cur.execute("PRAGMA foreign_keys=ON")
+    cur.execute("PRAGMA busy_timeout=10000")
+    cur.close()
+
+
+class Store:
+    """Durable storage. ``url`` is a SQLAlchemy URL (``sqlite:///path`` or ``postgresql+psycopg://``)."""
+
+    def __init__(self, url: str, migrate: bool = True) -> None:
+        self.url = url
+        self.engine: Engine = create_engine(url, pool_pre_ping=True, future=True)
+        self.dialect = self.engine.dialect.name
+        if self.dialect == "sqlite":
+            event.listen(self.engine, "connect", _sqlite_pragmas)
+        self._session = sessionmaker(self.engine, expire_on_commit=False)
+        if migrate:
+            self.migrate()
+
+    def migrate(self) -> None:
+        """Bring the schema to the newest migration (Alembic ``upgrade head``)."""
+        cfg = Config()
+        cfg.set_main_option("script_location", str(MIGRATIONS))
+        with self.engine.begin() as conn:
+            cfg.attributes["connection"] = conn
+            command.upgrade(cfg, "head")
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def ping(self) -> bool:
+        with self.engine.connect() as conn:
+            return conn.execute(text("SELECT 1")).scalar() == 1
+
+    def session(self) -> Session:
+        return self._session()
+
+    # -- jobs --------------------------------------------------------------------------------
+    def create_job(
+        self,
+        cell: str,
+        robot: str,
+        plan: dict[str, Any],
+        created_by: str,
+        body_hash: str,
+        idempotency_key: str | None = None,
+    ) -> tuple[dict[str, Any], bool]:
+        """Queue a job; returns (job, created). The same idempotency key with the same body gives
+        the same job; with another body, :class:`IdempotencyConflict`."""
+        if idempotency_key is not None:
+            found = self._by_key(idempotency_key, body_hash)
+            if found is not None:
+                return found, False
+        t = now()
+        job = Job(
+            id=str(uuid.uuid4()),
+            cell=cell,
+            robot=robot,
+            state="queued",
+            plan=plan,
+            progress={},
+            created_by=created_by,
+            idempotency_key=idempotency_key,
+            body_hash=body_hash,
+            created_at=t,
+            updated_at=t,
+        )
+        try:
+            with self.session() as s, s.begin():
+                s.add(job)
+                s.flush()
+                s.add(Event(job_id=job.id, kind="state", data={"state": "queued"}, created_at=t))
+        except IntegrityError:
+            found = self._by_key(idempotency_key, body_hash) if idempotency_key else None
+            if found is None:
+                raise
+            return found, False
+        return job_dict(job), True
+
+    def _by_key(self, key: str, body_hash: str) -> dict[str, Any] | None:
+        with self.session() as s:
+            j = s.scalars(select(Job).where(Job.idempotency_key == key)).first()
+            if j is None:
+                return None
+            if j.body_hash != body_hash:
+                raise IdempotencyConflict(f"idempotency key {key!r} was used with a different body")
+            return job_dict(j)
+
+    def get_job(self, job_id: str) -> dict[str, Any] | None:
+        with self.session() as s:
+            j = s.get(Job, job_id)
+            return job_dict(j) if j else None
+
+    def job_tasks(self, job_id: str) -> list[Any] | None:
+        with self.session() as s:
+            j = s.get(Job, job_id)
+            return j.tasks if j else None
+
+    def list_jobs(
+        self, state: str | None = None, cell: str | None = None, limit: int = 50, offset: int = 0
+    ) -> tuple[list[dict[str, Any]], int]:
+        with self.session() as s:
+            q = select(Job)
+            if state:
+                q = q.where(Job.state == state)
+            if cell:
+                q = q.where(Job.cell == cell)
+            total = s.scalar(select(func.count()).select_from(q.subquery()))
+            rows = s.scalars(q.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
+            return [job_dict(j) for j in rows], int(total or 0)
+
+    def claim_next(self, cell: str) -> dict[str, Any] | None:
+        """Atomically move the cell's oldest queued job to running; None if there is none, or if
+        the cell already has an active job (the database's partial unique index decides)."""
+        lock = " FOR UPDATE SKIP LOCKED" if self.dialect == "postgresql" else ""
+        sql = text(
+            "UPDATE jobs SET state = 'running', started_at = :t, updated_at = :t WHERE id = ("
+            "SELECT id FROM jobs WHERE cell = :cell AND state = 'queued' ORDER BY created_at, id LIMIT 1"
+            f"{lock}) RETURNING id"
+        )
+        t = now()
+        try:
+            with self.session() as s, s.begin():
+                job_id = s.execute(sql, {"t": t, "cell": cell}).scalar()
+                if job_id is None:
+                    return None
+                s.add(Event(job_id=job_id, kind="state", data={"state": "running"}, created_at=t))
+        except IntegrityError:
+            return None
+        return self.get_job(job_id)
+
+    def set_state(
+        self,
+        job_id: str,
+        state: str,
+        error: str | None = None,
+        reason: str | None = None,
+        only_from: Iterable[str] | None = None,
+    ) -> int | None:
+        """Change a job's state and log the event; returns the event id (None if not changed)."""
+        t = now()
+        with self.session() as s, s.begin():
+            q = update(Job).where(Job.id == job_id)
+            if only_from is not None:
+                q = q.where(Job.state.in_(list(only_from)))
+            values: dict[str, Any] = {"state": state, "updated_at": t}
+            if error is not None:
+                values["error"] = error
+            if state in TERMINAL_STATES:
+                values["finished_at"] = t
+            if s.execute(q.values(**values)).rowcount == 0:
+                return None
+            ev = Event(
+                job_id=job_id, kind="state", data={"state": state, "reason": reason, "error": error}, created_at=t
+            )
+            s.add(ev)
+            s.flush()
+            return ev.id
+
+    def set_tasks(self, job_id: str, tasks: list[Any], plan: dict[str, Any] | None = None) -> None:
+        with self.session() as s, s.begin():
+            values: dict[str, Any] = {"tasks": tasks, "updated_at": now()}
+            if plan is not None:
+                values["plan"] = plan
+            s.execute(update(Job).where(Job.id == job_id).values(**values))
+
+    def mark_interrupted(self, cell: str) -> list[str]:
+        """Jobs of ``cell`` that were active when the process died become ``interrupted``."""
+        t = now()
+        with self.session() as s, s.begin():
+            ids = list(s.scalars(select(Job.id).where(Job.cell == cell, Job.state.in_(ACTIVE_STATES))))
+            if ids:
+                s.execute(
+                    update(Job)
+                    .where(Job.id.in_(ids))
+                    .values(
+                        state="interrupted", updated_at=t, finished_at=t, error="the service stopped during the job"
+                    )
+                )
+                for i in ids:
+                    s.add(
+                        Event(
+                            job_id=i,
+                            kind="state",
+                            data={"state": "interrupted", "reason": "the service stopped during the job"},
+                            created_at=t,
+                        )
+                    )
+            return ids
+
+    def requeue_interrupted(self, job_id: str) -> bool:
+        """An operator's resume of an interrupted job: back to queued, keeping its points."""
+        return self.set_state(job_id, "queued", reason="resumed by an operator", only_from=["interrupted"]) is not None
+
+    # -- what a running job produces ---------------------------------------------------------
+    def record(self, job_id: str, kind: str, data: dict[str, Any], progress: dict[str, Any] | None = None) -> int:
+        """Store one engine event (a point, a pose or anything else) with its row, and the job's
+        progress, in one transaction. Returns the event id, which is the SSE id."""
+        t = now()
+        with self.session() as s, s.begin():
+            if kind == "point":
+                s.add(
+                    Point(
+                        job_id=job_id,
+                        set=data["set"],
+                        sweep=data["sweep"],
+                        point=data["point"],
+                        pass_=data["pass"],
+                        attempt=data["attempt"],
+                        joints_deg=data["joints_deg"],
+                        xyz_mm=data["xyz_mm"],
+                        measured_at=t,
+                    )
+                )
+            elif kind == "pose":
+                s.add(Pose(job_id=job_id, set=data["set"], sweep=data["sweep"], pass_=data["pass"], data=data))
+            if progress is not None:
+                s.execute(update(Job).where(Job.id == job_id).values(progress=progress, updated_at=t))
+            ev = Event(job_id=job_id, kind=kind, data=data, created_at=t)
+            s.add(ev)
+            s.flush()
+            return ev.id
+
+    def points(self, job_id: str, limit: int = 1000, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
+        with self.session() as s:
+            total = s.scalar(select(func.count()).select_from(Point).where(Point.job_id == job_id))
+            rows = s.scalars(
+                select(Point).where(Point.job_id == job_id).order_by(Point.id).limit(limit).offset(offset)
+            ).all()
+            return [
+                {
+                    "id": p.id,
+                    "set": p.set,
+                    "sweep": p.sweep,
+                    "point": p.point,
+                    "pass": p.pass_,
+                    "attempt": p.attempt,
+                    "joints_deg": p.joints_deg,
+                    "xyz_mm": p.xyz_mm,
+                    "measured_at": _iso(p.measured_at),
+                }
+                for p in rows
+            ], int(total or 0)
+
+    def poses(self, job_id: str) -> list[dict[str, Any]]:
+        with self.session() as s:
+            return [p.data for p in s.scalars(select(Pose).where(Pose.job_id == job_id).order_by(Pose.id))]
+
+    def completed_sweeps(self, job_id: str) -> list[dict[str, Any]]:
+        """Sweeps with a fitted pose, each with the points of the pass that gave it."""
+        with self.session() as s:
+            out = []
+            for pose in s.scalars(select(Pose).where(Pose.job_id == job_id).order_by(Pose.id)):
+                pts = s.scalars(
+                    select(Point)
+                    .where(Point.job_id == job_id, Point.sweep == pose.sweep, Point.pass_ == pose.pass_)
+                    .order_by(Point.point)
+                ).all()
+                out.append(
+                    {
+                        "set": pose.set,
+                        "sweep": pose.sweep,
+                        "joints_deg": [p.joints_deg for p in pts],
+                        "xyz_mm": [p.xyz_mm for p in pts],
+                    }
+                )
+            return out
+
+    def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[dict[str, Any]]:
+        with self.session() as s:
+            rows = s.scalars(
+                select(Event).where(Event.job_id == job_id, Event.id > after).order_by(Event.id).limit(limit)
+            ).all()
+            return [{"id": e.id, "kind": e.kind, "data": e.data, "at": _iso(e.created_at)} for e in rows]
+
+    def save_result(self, job_id: str, report: dict[str, Any], model_id: str | None) -> None:
+        with self.session() as s, s.begin():
+            s.merge(Result(job_id=job_id, report=report, model_id=model_id))
+            s.execute(update(Job).where(Job.id == job_id).values(model_id=model_id, updated_at=now()))
+
+    def result(self, job_id: str) -> dict[str, Any] | None:
+        with self.session() as s:
+            r = s.get(Result, job_id)
+            return None if r is None else {"report": r.report, "model_id": r.model_id}
+
+    # -- models ------------------------------------------------------------------------------
+    def add_model(self, model: dict[str, Any], source: str, statistics: dict[str, Any] | None = None) -> str:
+        mid = str(uuid.uuid4())
+        with self.session() as s, s.begin():
+            s.add(
+                Model(
+                    id=mid,
+                    name=str(model.get("name", "robot")),
+                    model=model,
+                    source=source,
+                    statistics=statistics,
+                    created_at=now(),
+                )
+            )
+        return mid
+
+    def get_model(self, model_id: str) -> dict[str, Any] | None:
+        with self.session() as s:
+            m = s.get(Model, model_id)
+            return None if m is None else self._model_dict(m)
+
+    def list_models(self, limit: int = 100, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
+        with self.session() as s:
+            total = s.scalar(select(func.count()).select_from(Model))
+            rows = s.scalars(select(Model).order_by(Model.created_at.desc()).limit(limit).offset(offset)).all()
+            return [self._model_dict(m) for m in rows], int(total or 0)
+
+    @staticmethod
+    def _model_dict(m: Model) -> dict[str, Any]:
+        return {
+            "id": m.id,
+            "name": m.name,
+            "model": m.model,
+            "source": m.source,
+            "statistics": m.statistics,
+            "created_at": _iso(m.created_at),
+        }
+
+    # -- audit -------------------------------------------------------------------------------
+    def audit(self, actor: str, action: str, job_id: str | None, detail: dict[str, Any] | None = None) -> None:
+        with self.session() as s, s.begin():
+            s.add(Audit(at=now(), actor=actor, action=action, job_id=job_id, detail=detail or {}))
+
+    def audit_log(self, limit: int = 100, offset: int = 0) -> list[dict[str, Any]]:
+        with self.session() as s:
+            rows = s.scalars(select(Audit).order_by(Audit.id.desc()).limit(limit).offset(offset)).all()
+            return [
+                {
+                    "id": a.id,
+                    "at": _iso(a.at),
+                    "actor": a.actor,
+                    "action": a.action,
+                    "job_id": a.job_id,
+                    "detail": a.detail,
+                }
+                for a in rows
+            ]
+
+    def count_jobs(self) -> int:
+        with self.session() as s:
+            return int(s.scalar(select(func.count()).select_from(Job)) or 0)
