@@ -280,9 +280,7 @@ def _turn_sign(points: Array, centre: Array, normal: Array, dq: Array) -> Array:
     return np.where(turn * np.sign(dq[:, -1]) >= 0, 1.0, -1.0)
 
 
-def fit_arcs(
-    points: np.ndarray, angles: np.ndarray, method: str = "ml", sigma: float | None = None
-) -> ArcFits:
+def fit_arcs(points: np.ndarray, angles: np.ndarray, method: str = "ml", sigma: float | None = None) -> ArcFits:
     """Fit a batch of sweeps.
 
     ``points``: (B, m, 3) or (m, 3) target positions in {S}, mm. ``angles``: (B, m) or (m,)

@@ -71,8 +71,7 @@ def fit_sweeps(
         check_motion(s, tol, lab)
     n = len(sweeps)
     fields: dict[str, list[Any]] = {
-        k: [None] * n
-        for k in ("pos", "rot", "cov", "sig", "rad", "rms", "plane", "circle", "steps", "ssr", "dof")
+        k: [None] * n for k in ("pos", "rot", "cov", "sig", "rad", "rms", "plane", "circle", "steps", "ssr", "dof")
     }
     by_m: dict[int, list[int]] = {}
     for i, s in enumerate(sweeps):

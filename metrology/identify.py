@@ -14,10 +14,11 @@ Units: mm and rad throughout.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from metrology.compliance import ComplianceTerms
 from metrology.frames import Array, kabsch, log_so3, matrix_rpy
 from metrology.kinematics import forward_vector, pose_jacobian
 from metrology.robot import RobotModel, parameter_is_angle, parameter_names
@@ -76,6 +77,9 @@ class Identification:
     iterations: int
     mode: str
     parameter_is_angle: Array = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    units: list[str] = field(default_factory=list)  # per identified parameter: mm, deg, rad/Nm, lumped
+    terms: ComplianceTerms | None = None  # the compliance parameters identified with the geometry
+    vector: Array | None = None  # every parameter, geometric then compliance (mm, rad)
 
 
 def _whiteners(cov: Array) -> Array:
@@ -83,33 +87,50 @@ def _whiteners(cov: Array) -> Array:
     return np.linalg.inv(np.linalg.cholesky(cov))
 
 
-def _pose_residuals(p: Array, n: int, data: PoseSet, white: Array) -> tuple[Array, Array]:
-    t, jac = pose_jacobian(p, n, data.joints)
-    r = np.concatenate(
-        [
-            data.poses[:, :3, 3] - t[:, :3, 3],
-            log_so3(data.poses[:, :3, :3] @ np.swapaxes(t[:, :3, :3], 1, 2)),
-        ],
-        axis=1,
-    )
-    rw = np.einsum("nij,nj->ni", white, r).ravel()
-    jw = np.einsum("nij,njk->nik", white, jac).reshape(-1, len(p))
-    return rw, jw
+class _Extra:
+    """Compliance columns: deflection of joint ``joint_index[k]`` is ``sum_k p_k basis[:, k]``."""
+
+    def __init__(self, basis: Array, joint_index: Array) -> None:
+        self.basis, self.joint_index = basis, joint_index
 
 
-def _point_residuals(p: Array, n: int, data: PointSet, white: Array | None) -> tuple[Array, Array]:
-    t, jac = pose_jacobian(p, n, data.joints)
-    r = data.xyz - t[:, :3, 3]
-    if white is None:
-        return (r / data.sigma).ravel(), (jac[:, :3, :] / data.sigma).reshape(-1, len(p))
-    rw = np.einsum("nij,nj->ni", white, r).ravel()
-    return rw, np.einsum("nij,njk->nik", white, jac[:, :3, :]).reshape(-1, len(p))
+def _geometric_size(n: int) -> int:
+    return 6 + 5 * n + 3
 
 
-def _residuals(p: Array, n: int, data: PoseSet | PointSet, white: Array | None) -> tuple[Array, Array]:
+def _model_jacobian(p_all: Array, n: int, joints: Array, extra: _Extra | None) -> tuple[Array, Array]:
+    """Poses and d pose / d (geometric parameters, compliance parameters) at reported ``joints``."""
+    g = _geometric_size(n)
+    p, pc = p_all[:g], p_all[g:]
+    q = joints
+    if extra is not None and pc.size:
+        q = joints.copy()
+        for k, j in enumerate(extra.joint_index):
+            q[:, j] += extra.basis[:, k] * pc[k]
+    t, jac = pose_jacobian(p, n, q)
+    if extra is not None:
+        cols = jac[:, :, 6 + 5 * extra.joint_index + 4] * extra.basis[:, None, :]
+        jac = np.concatenate([jac, cols], axis=2)
+    return t, jac
+
+
+def _residuals(
+    p: Array, n: int, data: PoseSet | PointSet, white: Array | None, extra: _Extra | None = None
+) -> tuple[Array, Array]:
+    """Whitened residuals and Jacobian (rows: 6 per pose or 3 per point)."""
+    t, jac = _model_jacobian(p, n, data.joints, extra)
     if isinstance(data, PoseSet):
-        return _pose_residuals(p, n, data, white)
-    return _point_residuals(p, n, data, white)
+        r = np.concatenate(
+            [data.poses[:, :3, 3] - t[:, :3, 3], log_so3(data.poses[:, :3, :3] @ np.swapaxes(t[:, :3, :3], 1, 2))],
+            axis=1,
+        )
+    else:
+        r = data.xyz - t[:, :3, 3]
+        jac = jac[:, :3, :]
+        if white is None:
+            return (r / data.sigma).ravel(), (jac / data.sigma).reshape(-1, jac.shape[-1])
+    rw = np.einsum("nij,nj->ni", white, r).ravel()
+    return rw, np.einsum("nij,njk->nik", white, jac).reshape(-1, jac.shape[-1])
 
 
 def _whitening(p: Array, n: int, data: PoseSet | PointSet) -> Array | None:
@@ -118,7 +139,7 @@ def _whitening(p: Array, n: int, data: PoseSet | PointSet) -> Array | None:
         return _whiteners(data.covariance)
     if isinstance(data, PointSet) and data.joint_sigma <= 0:
         return None
-    _, jac = pose_jacobian(p, n, data.joints)
+    _, jac = pose_jacobian(p[: _geometric_size(n)], n, data.joints)
     rows = 6 if isinstance(data, PoseSet) else 3
     jq = jac[:, :rows, [6 + 5 * i + 4 for i in range(n)]]  # d pose / d q_i = the theta_i columns
     eiv = data.joint_sigma**2 * np.einsum("nij,nkj->nik", jq, jq)
@@ -166,29 +187,33 @@ def _column_scale(n: int) -> Array:
 
 
 def select_identifiable(
-    jac_w: Array, n: int, candidates: Array, tol: float = 1e-6
+    jac_w: Array, names: list[str], priority: Array, candidates: Array, tol: float = 1e-6
 ) -> tuple[Array, list[Dropped]]:
-    """Indices kept (sorted) and the dropped ones with reasons, from a whitened Jacobian."""
-    names = parameter_names(n)
-    scaled = jac_w * (1.0 / _column_scale(n))
-    norms = np.linalg.norm(scaled, axis=0)
+    """Indices kept (sorted) and the dropped ones with reasons, from a whitened Jacobian.
+
+    Greedy Gram-Schmidt on unit-norm columns in ``priority`` order: a column is kept when more than
+    ``tol`` of it lies outside the span of those kept before it.
+    """
+    norms = np.linalg.norm(jac_w, axis=0)
     basis: list[Array] = []
     kept: list[int] = []
     dropped: list[Dropped] = []
-    for j in priority_order(n):
+    for j in priority:
         if not candidates[j]:
             continue
         if norms[j] == 0:
             dropped.append(Dropped(names[j], "does not affect the measurements"))
             continue
-        c = scaled[:, j] / norms[j]
-        r = c - sum((b @ c) * b for b in basis) if basis else c
-        r = r - sum((b @ r) * b for b in basis) if basis else r
+        c = jac_w[:, j] / norms[j]
+        r = c
+        for _ in range(2):  # twice is enough (Kahan-Parlett)
+            for b in basis:
+                r = r - (b @ r) * b
         if np.linalg.norm(r) > tol:
             basis.append(r / np.linalg.norm(r))
             kept.append(j)
             continue
-        cols = scaled[:, kept] / norms[kept]
+        cols = jac_w[:, kept] / norms[kept]
         coef, *_ = np.linalg.lstsq(cols, c, rcond=None)
         big = np.argsort(-np.abs(coef))
         partners = [names[kept[k]] for k in big if abs(coef[k]) > 0.05 * np.abs(coef).max()][:6]
@@ -201,18 +226,33 @@ def identify(
     data: PoseSet | PointSet,
     max_iter: int = 50,
     rank_tol: float = 1e-6,
+    compliance: ComplianceTerms | None = None,
 ) -> Identification:
-    """Identify the kinematic parameters of ``nominal`` from poses or raw points.
+    """Identify the kinematic parameters of ``nominal`` from poses or raw points, and the joint
+    compliance terms too when ``compliance`` is given.
 
     The base in ``nominal`` is ignored: it is registered from the data first.
     """
     n = nominal.n_joints
-    p = nominal.with_base(register_base(nominal, data)).vector()
+    g = _geometric_size(n)
+    names = parameter_names(n)
+    units = ["deg" if a else "mm" for a in parameter_is_angle(n)]
+    candidates = candidate_mask(nominal)
+    priority = priority_order(n)
+    extra = None
+    p = nominal.with_base(register_base(nominal, data)).with_compliance(None).vector()
+    if compliance is not None:
+        extra = _Extra(compliance.basis(data.joints), compliance.joint_index)
+        names += compliance.names
+        units += compliance.units
+        candidates = np.concatenate([candidates, np.ones(len(compliance), dtype=bool)])
+        priority = np.concatenate([priority, g + np.arange(len(compliance))])
+        p = np.concatenate([p, np.zeros(len(compliance))])
     p0 = p.copy()
     white = _whitening(p, n, data)
-    r, jac = _residuals(p, n, data, white)
-    idx, dropped = select_identifiable(jac, n, candidate_mask(nominal), rank_tol)
-    scale = _column_scale(n)[idx]
+    r, jac = _residuals(p, n, data, white, extra)
+    idx, dropped = select_identifiable(jac, names, priority, candidates, rank_tol)
+    scale = 1.0 / np.linalg.norm(jac[:, idx], axis=0)  # Jacobi scaling
     cost = r @ r
     lam = 1e-6
     it = 0
@@ -220,11 +260,10 @@ def identify(
         it += 1
         js = jac[:, idx] * scale
         a = js.T @ js
-        g = js.T @ r
-        step = np.linalg.solve(a + lam * np.diag(np.diag(a)), g) * scale
+        step = np.linalg.solve(a + lam * np.diag(np.diag(a)), js.T @ r) * scale
         trial = p.copy()
         trial[idx] += step
-        r_t, jac_t = _residuals(trial, n, data, white)
+        r_t, jac_t = _residuals(trial, n, data, white, extra)
         cost_t = r_t @ r_t
         if cost_t <= cost:
             done = cost - cost_t <= 1e-10 * max(cost, 1.0)
@@ -237,21 +276,29 @@ def identify(
             if lam > 1e8:
                 break
     js = jac[:, idx] * scale
-    # Condition number of the whitened Jacobian with unit-norm columns (Jacobi scaling).
     sv = np.linalg.svd(js / np.linalg.norm(js, axis=0), compute_uv=False)
     dof = r.size - idx.size
     chi2 = float(cost / dof) if dof > 0 else float("nan")
-    cov_s = np.linalg.inv(js.T @ js) * max(1.0, chi2 if np.isfinite(chi2) else 1.0)
-    cov = cov_s * np.outer(scale, scale)
-    names = parameter_names(n)
+    cov = np.linalg.inv(js.T @ js) * np.outer(scale, scale) * max(1.0, chi2 if np.isfinite(chi2) else 1.0)
+    sigma = np.sqrt(np.diag(cov))
+    model = nominal.with_vector(p[:g]).with_compliance(None)
+    if compliance is not None:
+        values = p[g:].copy()
+        sig = np.zeros(len(compliance))
+        comp_idx = idx >= g
+        sig[idx[comp_idx] - g] = sigma[comp_idx]
+        model = model.with_compliance(compliance.compliance(values, sig))
+        if compliance.form == "catalogue" and model.dynamics is None:
+            model = replace(model, dynamics=compliance.dynamics)
+    is_angle = np.concatenate([parameter_is_angle(n), np.zeros(len(names) - g, dtype=bool)])
     return Identification(
         nominal=nominal,
-        model=nominal.with_vector(p),
+        model=model,
         names=[names[k] for k in idx],
         index=idx,
         nominal_values=p0[idx],
         values=p[idx],
-        sigma=np.sqrt(np.diag(cov)),
+        sigma=sigma,
         covariance=cov,
         dropped=dropped,
         condition_number=float(sv[0] / sv[-1]),
@@ -259,28 +306,36 @@ def identify(
         dof=dof,
         iterations=it,
         mode="poses" if isinstance(data, PoseSet) else "points",
-        parameter_is_angle=parameter_is_angle(n)[idx],
+        parameter_is_angle=is_angle[idx],
+        units=[units[k] for k in idx],
+        terms=compliance,
+        vector=p,
     )
 
 
 def fit_base_only(nominal: RobotModel, data: PoseSet | PointSet, max_iter: int = 30) -> RobotModel:
     """The nominal model with only its base fitted: the 'before calibration' model."""
     n = nominal.n_joints
-    p = nominal.with_base(register_base(nominal, data)).vector()
+    rigid = nominal.with_compliance(None)
+    p = rigid.with_base(register_base(rigid, data)).vector()
     white = _whitening(p, n, data)
     idx = np.arange(6)
     scale = _column_scale(n)[idx]
     for _ in range(max_iter):
         r, jac = _residuals(p, n, data, white)
-        step, *_ = np.linalg.lstsq(jac[:, idx] * scale, r, rcond=None)
-        p[idx] += step * scale
+        step, *_ = np.linalg.lstsq(jac[:, idx] / scale, r, rcond=None)
+        p[idx] += step / scale
         if np.max(np.abs(step)) < 1e-10:
             break
-    return nominal.with_vector(p)
+    return rigid.with_vector(p)
 
 
 def predicted_position_rms(result: Identification, joints: Array) -> Array:
     """RMS position error (mm) that the parameter covariance alone predicts at each configuration."""
-    _, jac = pose_jacobian(result.model.vector(), result.model.n_joints, joints)
+    joints = np.atleast_2d(joints)
+    n = result.model.n_joints
+    extra = None if result.terms is None else _Extra(result.terms.basis(joints), result.terms.joint_index)
+    p = result.vector if result.vector is not None else result.model.vector()
+    _, jac = _model_jacobian(p, n, joints, extra)
     jp = jac[:, :3, result.index]
     return np.sqrt(np.einsum("nij,jk,nik->n", jp, result.covariance, jp))

@@ -24,8 +24,9 @@ def _step(frames: Array, rot: Array | None = None, axis: int = 0, dist: Array | 
     return out
 
 
-def _walk(p: Array, n: int, q: Array, record: bool):
-    """Run the chain for joint vectors ``q`` (N, n); optionally record (kind, axis, origin)."""
+def _walk(p: Array, n: int, q: Array, record: bool, frames: list[Array] | None = None):
+    """Run the chain for joint vectors ``q`` (N, n); optionally record (kind, axis, origin) of each
+    elementary transform, and the frame of every link and of {E} into ``frames``."""
     npts = q.shape[0]
     f = np.zeros((npts, 4, 4))
     f[:, 3, 3] = 1.0
@@ -62,17 +63,33 @@ def _walk(p: Array, n: int, q: Array, record: bool):
         rot(1, np.full(npts, beta))
         tra(2, np.full(npts, d))
         rot(2, theta + q[:, i])
+        if frames is not None:
+            frames.append(f)
     phi, ta, td = p[6 + 5 * n :]
     rot(2, np.full(npts, phi))
     tra(0, np.full(npts, ta))
     tra(2, np.full(npts, td))
+    if frames is not None:
+        frames.append(f)
     return f, steps
 
 
 def forward(model: RobotModel, q: Array) -> Array:
-    """Poses of {E} in {S}, (N, 4, 4), for joint vectors ``q`` (N, n) or (n,) in rad."""
+    """Poses of {E} in {S}, (N, 4, 4), for joint vectors ``q`` (N, n) or (n,) in rad (as reported
+    by the controller: a model with joint compliance adds its gravity deflection first)."""
     q2 = np.atleast_2d(np.asarray(q, dtype=float))
+    if model.compliance is not None:
+        from metrology.compliance import deflection
+
+        q2 = q2 + deflection(model, q2)
     return _walk(model.vector(), model.n_joints, q2, record=False)[0]
+
+
+def link_frames(p: Array, n: int, q: Array) -> Array:
+    """Frames of links 1..n and of {E}, (N, n + 1, 4, 4), from a parameter vector (rigid chain)."""
+    frames: list[Array] = []
+    _walk(np.asarray(p, dtype=float), n, np.atleast_2d(q), record=False, frames=frames)
+    return np.stack(frames, axis=1)
 
 
 def forward_vector(p: Array, n: int, q: Array) -> Array:

@@ -18,13 +18,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from metrology.frames import Array
-from metrology.identify import ANGLE_SCALE_MM, candidate_mask, select_identifiable
+from metrology.identify import ANGLE_SCALE_MM, candidate_mask, priority_order, select_identifiable
 from metrology.kinematics import forward, pose_jacobian
-from metrology.robot import RobotModel, parameter_is_angle
+from metrology.robot import RobotModel, parameter_is_angle, parameter_names
 
-INDICES = ("O1", "O3", "O4")
+INDICES = ("O1", "O3", "O4")  # observability indices
+_RANK_SAMPLE = 100  # configurations used to choose the identifiable columns
+CRITERIA = (*INDICES, "I")  # what select() can maximise; "I": I-optimal (mean position variance)
 
 
 @dataclass(frozen=True)
@@ -123,16 +126,33 @@ def candidates(
     return pool[:count]
 
 
+def _column_scale(n: int) -> Array:
+    return np.where(parameter_is_angle(n), ANGLE_SCALE_MM, 1.0)
+
+
 def _blocks(model: RobotModel, configs: Array, spec: SweepSpec) -> tuple[Array, Array]:
     """Per-configuration raw-point Jacobian blocks (K, 3m, L) over the identifiable columns."""
     k, n = len(configs), model.n_joints
     q = sweep_joints(configs, spec).reshape(-1, n)
     _, jac = pose_jacobian(model.vector(), n, q)
     jac = jac[:, :3, :].reshape(k, 3 * spec.points, -1)
-    scale = np.where(parameter_is_angle(n), ANGLE_SCALE_MM, 1.0)
+    scale = _column_scale(n)
     jac = jac / scale
-    idx, _ = select_identifiable(jac.reshape(-1, jac.shape[-1]) * scale, n, candidate_mask(model))
+    # Which parameters are identifiable is structural: a sample of the configurations tells.
+    sample = jac[:: max(1, k // _RANK_SAMPLE)]
+    idx, _ = select_identifiable(
+        sample.reshape(-1, jac.shape[-1]) * scale, parameter_names(n), priority_order(n), candidate_mask(model)
+    )
     return jac[:, :, idx], idx
+
+
+def _position_weight(model: RobotModel, workspace: Array, idx: Array) -> Array:
+    """W = mean of J^T J over ``workspace`` (position rows, scaled columns ``idx``): tr(W C) is the
+    mean squared position error there for a parameter covariance C (scaled units)."""
+    n = model.n_joints
+    _, jac = pose_jacobian(model.vector(), n, np.atleast_2d(workspace))
+    jp = jac[:, :3, idx] / _column_scale(n)[idx]
+    return np.einsum("vri,vrj->ij", jp, jp) / len(jp)
 
 
 def index_value(sv: Array, measurements: int, index: str = "O1") -> float:
@@ -153,42 +173,133 @@ def observability(model: RobotModel, configs: Array, spec: SweepSpec, index: str
     return index_value(sv, len(configs), index)
 
 
-def select(model: RobotModel, pool: Array, count: int, spec: SweepSpec, index: str = "O1", passes: int = 3) -> Array:
-    """Indices into ``pool`` of ``count`` configurations that maximise the observability index."""
+def predicted_position_rms(
+    model: RobotModel, configs: Array, spec: SweepSpec, workspace: Array, sigma_mm: float = 1.0
+) -> float:
+    """RMS position error (mm) over ``workspace`` that calibrating from sweeps at ``configs`` leaves,
+    for isotropic point noise ``sigma_mm`` (linearised: sqrt(tr(W (J^T J)^-1)) sigma)."""
+    blocks, idx = _blocks(model, configs, spec)
+    a = np.einsum("kri,krj->ij", blocks, blocks)
+    w = _position_weight(model, workspace, idx)
+    return float(math.sqrt(np.trace(w @ np.linalg.inv(a))) * sigma_mm)
+
+
+class _Criterion:
+    """A selection criterion on the information matrix A = sum of the chosen blocks' B^T B.
+
+    ``score(a)`` is to be maximised. ``upper(a, x)`` bounds ``score(a + B_k^T B_k)`` from above for
+    every candidate k cheaply (``x``: the blocks as (K r, L)), so an exchange step evaluates the exact
+    score only for candidates whose bound beats the best found so far.
+    """
+
+    def __init__(self, index: str, w: Array | None) -> None:
+        self.index, self.w = index, w
+
+    def score(self, a: Array) -> Array:
+        """Scores of one (L, L) or a stack (T, L, L) of information matrices."""
+        if self.index == "O1":
+            return 2.0 * np.log(np.diagonal(np.linalg.cholesky(a), axis1=-2, axis2=-1)).sum(-1)
+        if self.index == "I":
+            return -np.einsum("ij,...ji->...", self.w, np.linalg.inv(a))
+        ev = np.linalg.eigvalsh(a)
+        if self.index == "O3":
+            return ev[..., 0]
+        return ev[..., 0] / np.sqrt(ev[..., -1])  # O4 = s_min^2 / s_max = l_min / sqrt(l_max)
+
+    def upper(self, a: Array, info: Array, x: Array, rows: int) -> Array:
+        if self.index in ("O1", "I"):
+            ai = np.linalg.inv(a)
+            # O1: logdet(A + B^T B) - logdet(A) = logdet(I + G) <= tr(G) = tr(A^-1 B^T B), G = B A^-1 B^T.
+            # I: tr(W A^-1) - tr(W (A + B^T B)^-1) = tr((I + G)^-1 H) <= tr(H) = tr(A^-1 W A^-1 B^T B).
+            m = ai if self.index == "O1" else ai @ self.w @ ai
+            return self.score(a) + info.reshape(len(info), -1) @ m.ravel()
+        # O3/O4: l_min(A + B^T B) <= l_min(V^T (A + B^T B) V) for the orthonormal V of A's two smallest
+        # eigenvectors (Cauchy interlacing), in closed form for 2 x 2; l_max only grows.
+        ev, vec = scipy.linalg.eigh(a, driver="evr", check_finite=False)
+        p = (x @ vec[:, :2]).reshape(len(info), rows, 2)
+        c = np.swapaxes(p, 1, 2) @ p
+        c00, c11, c01 = c[:, 0, 0] + ev[0], c[:, 1, 1] + ev[1], c[:, 0, 1]
+        lmin = 0.5 * (c00 + c11) - np.sqrt(0.25 * (c00 - c11) ** 2 + c01**2)
+        return lmin if self.index == "O3" else lmin / math.sqrt(ev[-1])
+
+
+def _best_addition(
+    crit: _Criterion, a: Array, info: Array, x: Array, rows: int, free: Array, floor: float, chunk: int = 8
+) -> tuple[int, float]:
+    """The free candidate whose addition to ``a`` scores highest, if it beats ``floor``; else (-1, floor)."""
+    ub = crit.upper(a, info, x, rows)
+    ub[~free] = -np.inf
+    order = np.argsort(-ub)
+    best, best_score = -1, floor
+    for start in range(0, int(free.sum()), chunk):
+        ks = order[start : start + chunk]
+        if ub[ks[0]] <= best_score:
+            break
+        s = crit.score(a + info[ks])
+        i = int(np.argmax(s))
+        if s[i] > best_score:
+            best, best_score = int(ks[i]), float(s[i])
+    return best, best_score
+
+
+def select(
+    model: RobotModel,
+    pool: Array,
+    count: int,
+    spec: SweepSpec,
+    index: str = "O1",
+    passes: int = 5,
+    workspace: Array | None = None,
+) -> Array:
+    """Indices into ``pool`` of ``count`` configurations that maximise the criterion ``index``.
+
+    ``index``: an observability index (``INDICES``: O1, the D-optimal design, by default; O3; O4), or
+    ``"I"``, I-optimality: the least mean predicted position variance of {E}'s origin over
+    ``workspace`` (configurations, rad; default the pool, a sample of the feasible workspace),
+    i.e. tr(W A^-1) with W the mean of J^T J there.
+
+    Greedy D-optimal addition, then up to ``passes`` exchange passes: each chosen configuration in
+    turn is swapped for the pool's best replacement while the criterion improves (rank-3m updates;
+    candidates are pruned by a cheap upper bound of the criterion, so the search is exact).
+    """
+    if index not in CRITERIA:
+        raise ValueError(f"unknown selection criterion {index!r}; expected one of {CRITERIA}")
     if count > len(pool):
         raise ValueError(f"cannot select {count} configurations from a pool of {len(pool)}")
-    blocks, _ = _blocks(model, pool, spec)
+    blocks, idx = _blocks(model, pool, spec)
+    k, rows, lsz = blocks.shape
+    x = blocks.reshape(-1, lsz)
     info = np.einsum("kri,krj->kij", blocks, blocks)  # (K, L, L)
-    lsz = blocks.shape[-1]
-    a = np.eye(lsz) * 1e-6 * np.trace(info.sum(0)) / lsz
+    reg = np.eye(lsz) * 1e-9 * np.trace(info.mean(0)) / lsz
+    # Greedy D-optimal start: logdet(I + B A^-1 B^T) for every candidate.
+    a = reg * 1e3
     chosen: list[int] = []
-    free = np.ones(len(pool), dtype=bool)
+    free = np.ones(k, dtype=bool)
     for _ in range(count):
-        ainv = np.linalg.inv(a)
-        gain = np.linalg.slogdet(np.eye(blocks.shape[1]) + blocks @ ainv @ np.swapaxes(blocks, 1, 2))[1]
+        c = np.linalg.cholesky(np.linalg.inv(a))
+        y = (x @ c).reshape(k, rows, lsz)
+        g = y @ np.swapaxes(y, 1, 2) + np.eye(rows)
+        gain = 2.0 * np.log(np.diagonal(np.linalg.cholesky(g), axis1=1, axis2=2)).sum(1)
         gain[~free] = -np.inf
         best = int(np.argmax(gain))
         chosen.append(best)
         free[best] = False
         a = a + info[best]
-
-    def score(sel: list[int]) -> float:
-        sv = np.linalg.svd(blocks[sel].reshape(-1, lsz), compute_uv=False)
-        return index_value(sv, len(sel), index)
-
-    current = score(chosen)
-    rng = np.random.default_rng(0)
+    w = _position_weight(model, pool if workspace is None else workspace, idx) if index == "I" else None
+    crit = _Criterion(index, w)
     for _ in range(passes):
+        a = reg + info[chosen].sum(0)
+        current = float(crit.score(a))
         improved = False
-        for pos in rng.permutation(count):
-            for cand in rng.choice(np.nonzero(free)[0], size=min(24, int(free.sum())), replace=False):
-                trial = chosen.copy()
-                trial[pos] = int(cand)
-                s = score(trial)
-                if s > current * (1 + 1e-9):
-                    free[chosen[pos]], free[cand] = True, False
-                    chosen, current, improved = trial, s, True
-                    break
+        for pos in range(count):
+            j = chosen[pos]
+            aj = a - info[j]
+            tol = 1e-9 * abs(current) + 1e-12
+            cand, s = _best_addition(crit, aj, info, x, rows, free, current + tol)
+            if cand >= 0:
+                free[j], free[cand] = True, False
+                chosen[pos] = cand
+                a, current, improved = aj + info[cand], s, True
         if not improved:
             break
     return np.array(chosen)

@@ -25,6 +25,45 @@ BASE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
 TOOL_FIELDS = ("phi", "a", "d")
 
 
+GRAVITY = (0.0, 0.0, -9.80665)  # m/s^2 in the robot base frame: "down" for a floor mount
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Mass model for gravity torques: per link mass (kg) and centre of mass (mm, in the link's
+    frame), a payload (kg, mm in {E}) and gravity (m/s^2, robot base frame)."""
+
+    masses: Array  # (n,)
+    coms: Array  # (n, 3)
+    payload_mass: float = 0.0
+    payload_com: Array = field(default_factory=lambda: np.zeros(3))
+    gravity: Array = field(default_factory=lambda: np.array(GRAVITY))
+
+    def with_scale(self, factors: Array) -> Dynamics:
+        """Masses scaled per body (n links, then the payload): a catalogue that is off."""
+        f = np.asarray(factors, dtype=float)
+        return replace(self, masses=self.masses * f[:-1], payload_mass=self.payload_mass * float(f[-1]))
+
+
+@dataclass(frozen=True)
+class Compliance:
+    """Joint compliance under gravity: actual angle = reported + deflection(q).
+
+    ``joints`` are 1-based. Catalogue form: ``c`` (rad/Nm) per joint, torques from the model's
+    :class:`Dynamics`. Mass-free form: ``lumped`` coefficients of the gravity-torque basis terms
+    of :func:`metrology.compliance.lumped_terms`. ``sigma`` holds their standard deviations.
+    """
+
+    joints: tuple[int, ...]
+    c: Array | None = None
+    lumped: Array | None = None
+    sigma: Array | None = None
+
+    @property
+    def form(self) -> str:
+        return "catalogue" if self.c is not None else "lumped"
+
+
 @dataclass(frozen=True)
 class RobotModel:
     """A serial revolute robot. Arrays are mm and rad; ``links`` is (n, 5) in LINK_FIELDS order."""
@@ -34,6 +73,8 @@ class RobotModel:
     tool: Array  # (3,): phi, a, d
     base: Array = field(default_factory=lambda: np.zeros(6))  # x, y, z, roll, pitch, yaw
     joint_limits: Array | None = None  # (n, 2) rad
+    dynamics: Dynamics | None = None
+    compliance: Compliance | None = None
 
     @property
     def n_joints(self) -> int:
@@ -52,9 +93,10 @@ class RobotModel:
     def with_vector(self, p: Array) -> RobotModel:
         p = np.asarray(p, dtype=float)
         n = self.n_joints
-        return replace(
-            self, base=p[:6].copy(), links=p[6 : 6 + 5 * n].reshape(n, 5).copy(), tool=p[6 + 5 * n :].copy()
-        )
+        return replace(self, base=p[:6].copy(), links=p[6 : 6 + 5 * n].reshape(n, 5).copy(), tool=p[6 + 5 * n :].copy())
+
+    def with_compliance(self, compliance: Compliance | None) -> RobotModel:
+        return replace(self, compliance=compliance)
 
     def with_base(self, base: Array) -> RobotModel:
         return replace(self, base=np.asarray(base, dtype=float).copy())
@@ -79,6 +121,7 @@ def _model(
     rows_deg_mm: list[list[float]],
     tool: tuple[float, float, float],
     limits_deg: list[tuple[float, float]],
+    dynamics: Dynamics | None = None,
 ) -> RobotModel:
     links = np.array(rows_deg_mm, dtype=float)
     links[:, [0, 2, 4]] = np.radians(links[:, [0, 2, 4]])
@@ -87,7 +130,18 @@ def _model(
         links=links,
         tool=np.array([math.radians(tool[0]), tool[1], tool[2]]),
         joint_limits=np.radians(np.array(limits_deg, dtype=float)),
+        dynamics=dynamics,
     )
+
+
+# A plausible mass model of a 6 kg-class arm like the HA-06 (not vendor data): kg, and mm in each
+# link's frame; the payload (a reflector adapter and a tool) in {E}.
+HA06_DYNAMICS = Dynamics(
+    masses=np.array([22.0, 14.0, 9.0, 3.5, 2.5, 0.8]),
+    coms=np.array([[0, 0, -120], [280, 0, 0], [90, -220, 0], [0, 0, -60], [0, -30, 0], [0, 0, 40]], dtype=float),
+    payload_mass=4.0,
+    payload_com=np.array([-120.0, 0.0, -50.0]),
+)
 
 
 def _from_standard_dh(
@@ -126,6 +180,7 @@ def builtin_models() -> dict[str, RobotModel]:
             ],
             (0.0, 200.0, 100.0),
             [(-170, 170), (-90, 150), (-150, 150), (-180, 180), (-135, 135), (-360, 360)],
+            HA06_DYNAMICS,
         ),
         # Craig, Introduction to Robotics, Fig. 3.18 (modified DH); reflector on a 120 mm arm.
         "puma560": _model(
@@ -233,6 +288,10 @@ def model_from_dict(d: Any) -> RobotModel:
     name = d.get("name", "robot")
     if not isinstance(name, str):
         raise InputError("name", "must be a string")
+    dynamics = _dynamics_from_dict(d["dynamics"], len(rows)) if d.get("dynamics") is not None else None
+    compliance = _compliance_from_dict(d["compliance"], len(rows)) if d.get("compliance") is not None else None
+    if compliance is not None and compliance.c is not None and dynamics is None:
+        raise InputError("compliance.c_rad_per_Nm", "the catalogue form needs the dynamics field (masses)")
     return RobotModel(
         name=name,
         links=np.array(rows),
@@ -245,7 +304,107 @@ def model_from_dict(d: Any) -> RobotModel:
         ),
         base=np.array(xyz + list(np.radians(rpy))),
         joint_limits=limits,
+        dynamics=dynamics,
+        compliance=compliance,
     )
+
+
+def lumped_terms(n: int, joints: tuple[int, ...]) -> list[tuple[int, int, str]]:
+    """Basis terms of the mass-free compliance form: (joint, body, kind), body n + 1 = payload,
+    kind m (mass) or sx, sy, sz (first mass moment in the body's frame)."""
+    return [(i, j, k) for i in joints for j in range(i, n + 2) for k in ("m", "sx", "sy", "sz")]
+
+
+def term_name(term: tuple[int, int, str], n: int) -> str:
+    i, j, k = term
+    return f"k{i}_{'payload' if j == n + 1 else f'link{j}'}_{k}"
+
+
+def _dynamics_from_dict(d: Any, n: int) -> Dynamics:
+    if not isinstance(d, dict):
+        raise InputError("dynamics", "must be an object")
+    links = d.get("links")
+    if not isinstance(links, list) or len(links) != n:
+        raise InputError("dynamics.links", f"must hold one entry per joint ({n})")
+    masses, coms = [], []
+    for i, link in enumerate(links):
+        if not isinstance(link, dict):
+            raise InputError(f"dynamics.links[{i}]", "must be an object")
+        m = _number(link, "mass_kg", f"dynamics.links[{i}]")
+        if m < 0:
+            raise InputError(f"dynamics.links[{i}].mass_kg", "must not be negative")
+        masses.append(m)
+        coms.append(numbers(link.get("com_mm", [0, 0, 0]), 3, f"dynamics.links[{i}].com_mm"))
+    payload = d.get("payload", {"mass_kg": 0.0, "com_mm": [0, 0, 0]})
+    if not isinstance(payload, dict):
+        raise InputError("dynamics.payload", "must be an object")
+    pm = _number(payload, "mass_kg", "dynamics.payload")
+    if pm < 0:
+        raise InputError("dynamics.payload.mass_kg", "must not be negative")
+    gravity = numbers(d.get("gravity_mps2", list(GRAVITY)), 3, "dynamics.gravity_mps2")
+    return Dynamics(
+        np.array(masses),
+        np.array(coms),
+        pm,
+        np.array(numbers(payload.get("com_mm", [0, 0, 0]), 3, "dynamics.payload.com_mm")),
+        np.array(gravity),
+    )
+
+
+def _compliance_from_dict(d: Any, n: int) -> Compliance:
+    if not isinstance(d, dict):
+        raise InputError("compliance", "must be an object")
+    joints = d.get("joints")
+    if not isinstance(joints, list) or not joints or not all(isinstance(j, int) and 1 <= j <= n for j in joints):
+        raise InputError("compliance.joints", f"must list joint numbers 1..{n}")
+    jt = tuple(sorted(set(joints)))
+    if "c_rad_per_Nm" in d:
+        c = numbers(d["c_rad_per_Nm"], len(jt), "compliance.c_rad_per_Nm")
+        sig = d.get("sigma_rad_per_Nm")
+        return Compliance(
+            jt,
+            c=np.array(c),
+            sigma=np.array(numbers(sig, len(jt), "compliance.sigma_rad_per_Nm")) if sig is not None else None,
+        )
+    terms = lumped_terms(n, jt)
+    names = {term_name(t, n): k for k, t in enumerate(terms)}
+    values, sigmas = np.zeros(len(terms)), np.zeros(len(terms))
+    items = d.get("lumped")
+    if not isinstance(items, list):
+        raise InputError("compliance", "give c_rad_per_Nm (catalogue form) or lumped (mass-free form)")
+    for k, item in enumerate(items):
+        if not isinstance(item, dict) or item.get("term") not in names:
+            raise InputError(f"compliance.lumped[{k}].term", "unknown term")
+        values[names[item["term"]]] = _number(item, "value", f"compliance.lumped[{k}]")
+        if "sigma" in item:
+            sigmas[names[item["term"]]] = _number(item, "sigma", f"compliance.lumped[{k}]")
+    return Compliance(jt, lumped=values, sigma=sigmas)
+
+
+def _dynamics_to_dict(dyn: Dynamics) -> dict[str, Any]:
+    return {
+        "links": [
+            {"mass_kg": float(m), "com_mm": [float(v) for v in c]} for m, c in zip(dyn.masses, dyn.coms, strict=True)
+        ],
+        "payload": {"mass_kg": float(dyn.payload_mass), "com_mm": [float(v) for v in dyn.payload_com]},
+        "gravity_mps2": [float(v) for v in dyn.gravity],
+    }
+
+
+def _compliance_to_dict(comp: Compliance, n: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"joints": list(comp.joints)}
+    if comp.c is not None:
+        out["c_rad_per_Nm"] = [float(v) for v in comp.c]
+        if comp.sigma is not None:
+            out["sigma_rad_per_Nm"] = [float(v) for v in comp.sigma]
+        return out
+    sig = comp.sigma if comp.sigma is not None else np.zeros(len(comp.lumped))
+    out["lumped"] = [
+        {"term": term_name(t, n), "value": float(v), "sigma": float(s)}
+        for t, v, s in zip(lumped_terms(n, comp.joints), comp.lumped, sig, strict=True)
+        if v != 0.0
+    ]
+    return out
 
 
 def model_to_dict(model: RobotModel) -> dict[str, Any]:
@@ -267,6 +426,12 @@ def model_to_dict(model: RobotModel) -> dict[str, Any]:
         ],
         "tool": {"phi_deg": deg(model.tool[0]), "a_mm": float(model.tool[1]), "d_mm": float(model.tool[2])},
         "joint_limits_deg": [[deg(lo), deg(hi)] for lo, hi in model.limits],
+        **({"dynamics": _dynamics_to_dict(model.dynamics)} if model.dynamics is not None else {}),
+        **(
+            {"compliance": _compliance_to_dict(model.compliance, model.n_joints)}
+            if model.compliance is not None
+            else {}
+        ),
     }
 
 

@@ -92,14 +92,12 @@ def check_fit(fits: ArcFits, i: int, tol: SweepTolerances, where: str) -> None:
     if fits.plane_rms[i] > tol.max_plane_rms_mm:
         raise InputError(
             f"{where}.points",
-            f"the points do not lie on a circle: plane RMS {fits.plane_rms[i]:.4f} mm "
-            f"> {tol.max_plane_rms_mm} mm",
+            f"the points do not lie on a circle: plane RMS {fits.plane_rms[i]:.4f} mm > {tol.max_plane_rms_mm} mm",
         )
     if fits.circle_rms[i] > tol.max_circle_rms_mm:
         raise InputError(
             f"{where}.points",
-            f"the points do not lie on a circle: circle RMS {fits.circle_rms[i]:.4f} mm "
-            f"> {tol.max_circle_rms_mm} mm",
+            f"the points do not lie on a circle: circle RMS {fits.circle_rms[i]:.4f} mm > {tol.max_circle_rms_mm} mm",
         )
     worst = np.abs(fits.step_error[i])
     if worst.size and worst.max() > math.radians(tol.max_step_error_deg):
