@@ -177,6 +177,19 @@ def test_batches_do_not_mix():
             np.testing.assert_allclose(batch.rotation[k], one.rotation[0], atol=1e-12)
 
 
+def test_degenerate_sweeps_are_nan_and_do_not_spoil_the_batch():
+    rng = np.random.default_rng(6)
+    pose, ang, good = simdata.circle_sweep(rng, 150.0, sigma_mm=0.0)
+    q = np.radians(ang)
+    still = good.copy()  # the joint did not move: every angle the same
+    line = good[0] + np.outer(np.arange(6.0), [1.0, 2.0, 3.0])  # points on a line
+    fit = fit_arcs(np.stack([still, good, line]), np.stack([np.full(6, q[0]), q, q]))
+    assert np.all(np.isnan(fit.position[[0, 2]]))
+    assert np.all(np.isnan(fit.rotation[[0, 2]]))
+    np.testing.assert_allclose(fit.position[1], pose[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(fit.rotation[1], pose[:3, :3], atol=1e-12)
+
+
 def test_bad_input():
     pts = np.zeros((2, 6, 3))
     with pytest.raises(ValueError, match="at least 3"):
@@ -233,22 +246,24 @@ SIGMA = 0.01
 
 def _model_points(theta, r0, dq):
     """Known-angle model, 7 parameters: origin P, rotation vector w (about {S}, applied on the
-    left of r0) and radius r:  p_k = P + r exp(w) r0 [cos dq_k - 1, sin dq_k, 0]."""
+    left of r0) and radius r:  p_k = P + r exp(w) r0 [cos dq_k - 1, sin dq_k, 0].
+    Batched: theta (B, 7), r0 (B, 3, 3), dq (m,) -> (B, m, 3)."""
     c = np.stack([np.cos(dq) - 1, np.sin(dq), np.zeros_like(dq)], axis=1)
-    r = Rotation.from_rotvec(theta[3:6]).as_matrix() @ r0
-    return theta[:3] + theta[6] * c @ r.T
+    r = Rotation.from_rotvec(theta[:, 3:6]).as_matrix() @ r0
+    return theta[:, None, :3] + theta[:, None, 6:7] * np.einsum("bij,kj->bki", r, c)
 
 
 def crb(r0, p0, radius, dq, sigma=SIGMA):
-    """Cramer-Rao bound of (P, w) for the known-angle model: inv(J^T J)[:6, :6] sigma^2, with J
-    by central differences of the model above (independent of arcfit's Jacobian)."""
-    theta = np.r_[p0, 0.0, 0.0, 0.0, radius]
-    jac = np.empty((3 * len(dq), 7))
+    """Cramer-Rao bounds (B, 6, 6) of (P, w) for the known-angle model: inv(J^T J)[:6, :6]
+    sigma^2, with J by central differences of the model above (not arcfit's Jacobian)."""
+    theta = np.concatenate([p0, np.zeros((len(p0), 3)), radius[:, None]], axis=1)
+    jac = np.empty((len(p0), 3 * len(dq), 7))
     for j in range(7):
-        h = np.zeros(7)
-        h[j] = 1e-6 * (radius if j == 6 else 1.0)
-        jac[:, j] = (_model_points(theta + h, r0, dq) - _model_points(theta - h, r0, dq)).ravel() / (2 * h[j])
-    return np.linalg.inv(jac.T @ jac)[:6, :6] * sigma**2
+        h = np.zeros((len(p0), 7))
+        h[:, j] = 1e-6 * (radius if j == 6 else 1.0)
+        diff = _model_points(theta + h, r0, dq) - _model_points(theta - h, r0, dq)
+        jac[:, :, j] = diff.reshape(len(p0), -1) / (2 * h[:, j : j + 1])
+    return np.linalg.inv(np.einsum("bki,bkj->bij", jac, jac))[:, :6, :6] * sigma**2
 
 
 def monte_carlo(seed, count, points=6, step_deg=20.0):
@@ -267,7 +282,7 @@ def monte_carlo(seed, count, points=6, step_deg=20.0):
 def accuracy(seed, count, points=6, step_deg=20.0):
     poses, q, pts, radius = monte_carlo(seed, count, points, step_deg)
     dq = q[0] - q[0, 0]
-    bounds = np.array([crb(t[:3, :3], t[:3, 3], r, dq) for t, r in zip(poses, radius, strict=True)])
+    bounds = crb(poses[:, :3, :3], poses[:, :3, 3], radius, dq)
     out = {"bound": bounds, "poses": poses}
     for method in ("ml", "paper"):
         fit = fit_arcs(pts, q, method=method)
