@@ -15,9 +15,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile("arcpose", deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile(
-    "thorough", deadline=None, max_examples=3000, suppress_health_check=[HealthCheck.too_slow]
-)
+settings.register_profile("thorough", deadline=None, max_examples=3000, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "arcpose"))
 
 VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"

@@ -73,6 +73,7 @@ def simulate(
     joints = np.radians([s[0] for s in sweeps])  # (B, m, n)
     xyz = np.array([s[1] for s in sweeps])
     fit = fit_arcs(xyz, joints[:, :, -1])
+    # Pooled point noise; noise-free runs keep the nominal weights (a zero covariance is singular).
     pooled = fit.ssr.sum() / (fit.dof * len(fit)) if sigma > 0 else SIGMA**2
     n = joints.shape[-1]
     return Run(
@@ -105,6 +106,7 @@ def check_identifiable_set(result, n: int = 6):
     assert len(result.names) == 27
     assert {d.name for d in result.dropped} == DROPPED
     assert result.names == [names[k] for k in result.index]
+    # Candidates are all parameters but the betas of non-parallel axes (only axes 2-3 are parallel).
     assert set(result.names) | DROPPED == {nm for nm in names if not nm.startswith("beta") or nm == "beta2"}
 
 
@@ -149,6 +151,9 @@ def three_seeds(to_vector):
 
 @pytest.mark.parametrize("mode", MODES)
 def test_calibration_goal_short(three_seeds, mode):
+    # The validation error of one run is one draw of the parameter errors: over 20 seeds its ratio
+    # to the floor spreads from ~0.6 to ~1.3 even with honest uncertainties, so the 1.2x goal is
+    # checked on the seed average (sum of errors / sum of floors).
     res = three_seeds[mode]
     # The floor is an RMS and the error a mean of norms (about 0.92 of the RMS for 3-D Gaussian
     # errors), so an honest fit sits a little under 1; the goal allows 1.2.
