@@ -9,17 +9,18 @@ both are computed against the measured poses. Units: mm and rad.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from metrology.arcfit import fit_arcs
+from metrology.compliance import DEFAULT_JOINTS, ComplianceTerms
 from metrology.errors import InputError
 from metrology.frames import Array, transform
 from metrology.identify import Identification, PointSet, PoseSet, fit_base_only, identify
 from metrology.kinematics import forward
-from metrology.robot import RobotModel
+from metrology.robot import Dynamics, RobotModel
 from metrology.stats import table4
 from metrology.sweep import Sweep, SweepTolerances, check_fit, check_motion
 
@@ -118,6 +119,11 @@ class Calibration:
     statistics: dict[str, Any]
     sigma_mm: float
     mode: str
+    selection: dict[str, Any] = field(default_factory=dict)  # which model "auto" kept, and why
+
+    @property
+    def model_kind(self) -> str:
+        return "compliant" if self.after.compliance is not None else "geometric"
 
 
 def point_set(sweeps: list[Sweep], sigma: float, joint_sigma: float = 0.0) -> PointSet:
@@ -130,6 +136,52 @@ def statistics(model: RobotModel, fits: PoseFits) -> dict[str, Any]:
     return table4(forward(model, fits.joints), fits.poses)
 
 
+MODELS = ("geometric", "compliant", "auto")
+AUTO_GAIN = 0.95  # auto keeps the compliant model only if it predicts at least 5 % better
+CV_FOLDS = 5
+
+
+def _data(fits: PoseFits, sweeps: list[Sweep], mode: str, sigma: float, joint_sigma: float) -> PoseSet | PointSet:
+    if mode == "poses":
+        return PoseSet(fits.joints, fits.poses, fits.covariance(sigma), joint_sigma)
+    return point_set(sweeps, sigma, joint_sigma)
+
+
+def _subset(fits: PoseFits, keep: np.ndarray) -> PoseFits:
+    k = np.nonzero(keep)[0]
+    return PoseFits(
+        ids=[fits.ids[i] for i in k],
+        joints=fits.joints[k],
+        poses=fits.poses[k],
+        cov_unit=None if fits.cov_unit is None else fits.cov_unit[k],
+        sigma=fits.sigma[k],
+        radius=fits.radius[k],
+        rms=fits.rms[k],
+        plane_rms=fits.plane_rms[k],
+        circle_rms=fits.circle_rms[k],
+        step_error=[fits.step_error[i] for i in k],
+        ssr=fits.ssr[k],
+        dof=fits.dof[k],
+        method=fits.method,
+    )
+
+
+def _held_out_error(model: RobotModel, fits: PoseFits) -> float:
+    """Mean position error (mm) of a model against measured poses it was not fitted to."""
+    return float(np.linalg.norm(forward(model, fits.joints)[:, :3, 3] - fits.poses[:, :3, 3], axis=1).mean())
+
+
+def compliance_terms(
+    nominal: RobotModel,
+    joints: tuple[int, ...] = DEFAULT_JOINTS,
+    form: str | None = None,
+    dynamics: Dynamics | None = None,
+) -> ComplianceTerms:
+    """Catalogue form when masses are known (in the model or given), else mass-free."""
+    dyn = dynamics if dynamics is not None else nominal.dynamics
+    return ComplianceTerms(nominal, form or ("catalogue" if dyn is not None else "lumped"), joints, dyn)
+
+
 def calibrate(
     nominal: RobotModel,
     sweeps: list[Sweep],
@@ -138,16 +190,24 @@ def calibrate(
     sigma: float | None = None,
     tolerances: SweepTolerances | None = None,
     joint_sigma: float = 0.0,
+    model: str = "geometric",
+    compliance: ComplianceTerms | None = None,
 ) -> Calibration:
     """Identify ``nominal``'s parameters from ``sweeps``; validate on ``validation`` if given.
 
     ``mode``: ``"points"`` fits the model straight to every measured point (the default: it
     measures more accurate, see bench/uncertainty.py); ``"poses"`` to the fitted {E} poses,
     weighted by their covariances. ``sigma`` (mm) fixes the point noise instead of pooling it;
-    ``joint_sigma`` (rad) is the read-back noise of the joint angles (raw-point mode weighs it).
+    ``joint_sigma`` (rad) is the read-back noise of the joint angles (weighed in both modes).
+    ``model``: ``"geometric"``, ``"compliant"`` (geometry plus joint compliance under gravity,
+    ``compliance`` or :func:`compliance_terms` of the nominal model), or ``"auto"``: fit both and
+    keep the compliant one only if it predicts the validation set (or, without one, held-out
+    sweeps in 5-fold cross-validation) at least 5 % better.
     """
     if mode not in ("points", "poses"):
         raise ValueError(f"unknown identification mode {mode!r}")
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
     n = nominal.n_joints
     for name, group in (("sweeps", sweeps), ("validation", validation or [])):
         for i, s in enumerate(group):
@@ -159,13 +219,61 @@ def calibrate(
     fits = fit_sweeps(sweeps, "ml", sigma, tolerances)
     vfits = fit_sweeps(validation, "ml", sigma, tolerances, "validation") if validation else None
     s = fits.pooled_sigma() if sigma is None else sigma
+    rigid = nominal.with_compliance(None)
     pose_data = PoseSet(fits.joints, fits.poses, fits.covariance(s), joint_sigma)
-    data = pose_data if mode == "poses" else point_set(sweeps, s, joint_sigma)
-    result = identify(nominal, data)
-    before = fit_base_only(nominal, pose_data)
+    data = _data(fits, sweeps, mode, s, joint_sigma)
+    terms = None
+    if model != "geometric":
+        terms = compliance if compliance is not None else compliance_terms(rigid)
+    selection: dict[str, Any] = {"requested": model}
+    if model == "auto":
+        geo = identify(rigid, data)
+        comp = identify(rigid, data, compliance=terms)
+        if vfits is not None:
+            e_geo, e_comp, how = _held_out_error(geo.model, vfits), _held_out_error(comp.model, vfits), "validation"
+        else:
+            e_geo, e_comp = _cross_validate(rigid, sweeps, fits, mode, s, joint_sigma, terms)
+            how = f"{CV_FOLDS}-fold cross-validation"
+        keep = e_comp < AUTO_GAIN * e_geo
+        result = comp if keep else geo
+        selection.update(
+            {
+                "chosen": "compliant" if keep else "geometric",
+                "by": how,
+                "mean_error_mm": {"geometric": e_geo, "compliant": e_comp},
+            }
+        )
+    else:
+        result = identify(rigid, data, compliance=terms)
+        selection["chosen"] = model
+    before = fit_base_only(rigid, pose_data)
     stats: dict[str, Any] = {
         "calibration": {"before": statistics(before, fits), "after": statistics(result.model, fits)}
     }
     if vfits is not None:
         stats["validation"] = {"before": statistics(before, vfits), "after": statistics(result.model, vfits)}
-    return Calibration(result, before, result.model, fits, vfits, stats, s, mode)
+    return Calibration(result, before, result.model, fits, vfits, stats, s, mode, selection)
+
+
+def _cross_validate(
+    rigid: RobotModel,
+    sweeps: list[Sweep],
+    fits: PoseFits,
+    mode: str,
+    sigma: float,
+    joint_sigma: float,
+    terms: ComplianceTerms,
+) -> tuple[float, float]:
+    """Mean held-out position error (mm) of the geometric and the compliant fit over folds."""
+    folds = np.arange(len(sweeps)) % CV_FOLDS
+    errors = {"geometric": [], "compliant": []}
+    for f in range(CV_FOLDS):
+        train = folds != f
+        if train.sum() < 8 or (~train).sum() == 0:
+            continue
+        sub = [s for s, k in zip(sweeps, train, strict=True) if k]
+        data = _data(_subset(fits, train), sub, mode, sigma, joint_sigma)
+        held = _subset(fits, ~train)
+        errors["geometric"].append(_held_out_error(identify(rigid, data).model, held))
+        errors["compliant"].append(_held_out_error(identify(rigid, data, compliance=terms).model, held))
+    return float(np.mean(errors["geometric"])), float(np.mean(errors["compliant"]))

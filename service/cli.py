@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from metrology.calibration import DEFAULT_MODE, calibrate, fit_sweeps
+from metrology.calibration import DEFAULT_MODE, calibrate, compliance_terms, fit_sweeps
 from metrology.errors import InputError
 from metrology.robot import check_joints
 from service import formats, tables
@@ -62,10 +62,26 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _joint_list(text: str) -> tuple[int, ...]:
+    try:
+        joints = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--compliant-joints must be joint numbers like 2,3,5, got {text!r}") from None
+    return joints
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     model = formats.robot_from_arg(args.robot)
     _, sweeps = _sweeps(args.sweeps)
     validation = _sweeps(args.validate)[1] if args.validate else None
+    terms = None
+    if args.model != "geometric":
+        try:
+            terms = compliance_terms(
+                model.with_compliance(None), _joint_list(args.compliant_joints), args.compliance_form
+            )
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     try:
         cal = calibrate(
             model,
@@ -74,6 +90,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             mode=args.mode,
             sigma=args.sigma,
             joint_sigma=math.radians(args.joint_noise),
+            model=args.model,
+            compliance=terms,
         )
     except InputError as exc:
         path = args.validate if exc.where.startswith("validation") else args.sweeps
@@ -87,9 +105,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         + f", identification from {cal.mode}, point noise {cal.sigma_mm * 1000:.2f} um"
     )
     print(
-        f"{len(res.names)} identifiable parameters, condition number {res.condition_number:.1f}, "
-        f"reduced chi-square {res.chi2_reduced:.3f}, {res.iterations} iterations"
+        f"{cal.model_kind} model: {len(res.names)} identifiable parameters, condition number "
+        f"{res.condition_number:.1f}, reduced chi-square {res.chi2_reduced:.3f}, {res.iterations} iterations"
     )
+    sel = cal.selection
+    if sel.get("requested") == "auto":
+        e = sel["mean_error_mm"]
+        print(
+            f"model selection ({sel['by']}): geometric {e['geometric']:.4f} mm, compliant {e['compliant']:.4f} mm "
+            f"-> {sel['chosen']}"
+        )
     print("dropped: " + "; ".join(f"{d.name} ({d.reason})" for d in res.dropped))
     print()
     print(tables.statistics_table(cal.statistics))
@@ -268,6 +293,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         metavar="DEG",
         help="read-back noise of the joint angles, deg (default 0); weighs the points for it",
+    )
+    c.add_argument(
+        "--model",
+        choices=("geometric", "compliant", "auto"),
+        default="auto",
+        help="geometric, geometric plus joint compliance under gravity, or auto (default): "
+        "compliance only if it predicts held-out poses at least 5%% better",
+    )
+    c.add_argument("--compliant-joints", default="2,3,5", help="compliant joints, 1-based (default 2,3,5)")
+    c.add_argument(
+        "--compliance-form",
+        choices=("catalogue", "lumped"),
+        help="catalogue (masses from the model file; default when it has them) or lumped (mass-free)",
     )
     c.add_argument("-v", "--verbose", action="store_true", help="also print every parameter")
     c.set_defaults(func=cmd_calibrate)

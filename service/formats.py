@@ -212,10 +212,6 @@ def predicted_poses_to_dict(model: RobotModel, joints: Array) -> dict[str, Any]:
     return {"format": POSES, "poses": [_pose_entry(t[i], joints[i], None) for i in range(len(t))]}
 
 
-def _unit(name: str, is_angle: bool) -> str:
-    return "deg" if is_angle else "mm"
-
-
 def report_dict(cal: Calibration) -> dict[str, Any]:
     """The ``arcpose.report/1`` document of a calibration."""
     res = cal.identification
@@ -225,7 +221,7 @@ def report_dict(cal: Calibration) -> dict[str, Any]:
         params.append(
             {
                 "name": name,
-                "unit": _unit(name, bool(res.parameter_is_angle[k])),
+                "unit": res.units[k] if res.units else ("deg" if res.parameter_is_angle[k] else "mm"),
                 "nominal": conv(float(res.nominal_values[k])),
                 "calibrated": conv(float(res.values[k])),
                 "sigma": conv(float(res.sigma[k])),
@@ -234,13 +230,14 @@ def report_dict(cal: Calibration) -> dict[str, Any]:
     return {
         "format": REPORT,
         "robot": res.nominal.name,
-        "model": "geometric",
+        "model": cal.model_kind,
         "identification": {
             "mode": cal.mode,
             "sigma_mm": cal.sigma_mm,
             "chi2_reduced": res.chi2_reduced,
             "iterations": res.iterations,
-            "parameters_all": parameter_names(res.nominal.n_joints),
+            "parameters_all": parameter_names(res.nominal.n_joints) + (res.terms.names if res.terms else []),
+            "model_selection": cal.selection,
         },
         "statistics": cal.statistics,
         "parameters": params,

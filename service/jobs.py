@@ -66,6 +66,7 @@ class JobRequest(BaseModel):
     tolerances: TolerancePlan = TolerancePlan()
     identification: Literal["points", "poses"] = "points"
     joint_noise_deg: float = Field(0.0, ge=0.0, le=1.0)
+    model: Literal["geometric", "compliant", "auto"] = "auto"
 
     def body_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
@@ -96,6 +97,7 @@ class JobRequest(BaseModel):
             tolerances=self.tolerances,
             identification=self.identification,
             joint_noise_deg=self.joint_noise_deg,
+            model=self.model,
         )
 
 

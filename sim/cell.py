@@ -17,7 +17,7 @@ import numpy as np
 from metrology.frames import Array, invert, matrix_rpy, rot_z, rpy_matrix, transform
 from metrology.identify import PointSet, identify
 from metrology.kinematics import forward
-from metrology.robot import RobotModel, parameter_is_angle, parameter_names
+from metrology.robot import Compliance, RobotModel, parameter_is_angle, parameter_names
 from sim.clock import SimClock
 from sim.robot import ModelSource, SimRobot
 from sim.tracker import SimTracker
@@ -138,7 +138,7 @@ class SimCell:
         q[:, -1] = np.clip(q[:, -1], lim[-1, 0], lim[-1, 1] - math.radians(step_deg * (points - 1)))
         joints = np.repeat(q, points, axis=0)
         joints[:, -1] += np.tile(np.radians(step_deg * np.arange(points)), configs)
-        xyz = forward(self.true_model, joints)[:, :3, 3]
+        xyz = forward(self.true_model.with_compliance(None), joints)[:, :3, 3]  # the geometry alone
         result = identify(self.nominal_model, PointSet(joints, xyz, 0.001))
         names = parameter_names(n)
         ang = parameter_is_angle(n)
@@ -149,6 +149,9 @@ class SimCell:
                 continue
             conv = math.degrees if ang[k] else float
             out.append(TrueError(names[k], "deg" if ang[k] else "mm", conv(nominal[k]), conv(value)))
+        comp = self.robot.true_model.compliance
+        if comp is not None and comp.c is not None:  # the catalogue compliance, joint by joint
+            out += [TrueError(f"c{j}", "rad/Nm", 0.0, float(c)) for j, c in zip(comp.joints, comp.c, strict=True)]
         self._equivalent[configs] = out
         return out
 
@@ -175,6 +178,7 @@ def make_sim_cell(
     error_deg: float = 0.1,
     perturb: str | Collection[str] = "all",
     encoder_noise_deg: float = 0.001,
+    compliance: Compliance | None = None,
     base_in_sensor: Any = None,
     acceptance_half_angle_deg: float = 30.0,
     latency_s: float = 0.05,
@@ -198,6 +202,7 @@ def make_sim_cell(
         error_deg=error_deg,
         perturb=perturb,
         encoder_noise_deg=encoder_noise_deg,
+        compliance=compliance,
         clock=clock,
         **(robot_options or {}),
     )

@@ -45,6 +45,7 @@ from drivers.safety import validate_speed, validate_target
 from drivers.timeouts import check_timeout, with_timeout
 from metrology.kinematics import forward
 from metrology.robot import (
+    Compliance,
     RobotModel,
     builtin_model,
     builtin_models,
@@ -188,6 +189,7 @@ class SimRobot:
         error_deg: float = 0.1,
         perturb: str | Collection[str] = "all",
         encoder_noise_deg: float = 0.001,
+        compliance: Compliance | None = None,
         max_speed_deg_s: float | Sequence[float] = 180.0,
         accel_deg_s2: float | Sequence[float] = 100.0,
         settle_s: float = 0.1,
@@ -204,7 +206,11 @@ class SimRobot:
             truth = resolve_model(true_model).with_base(np.zeros(6))
             if truth.n_joints != n:
                 raise ValueError(f"true model has {truth.n_joints} joints, the nominal model {n}")
-        self._true_model = truth
+        if compliance is not None:
+            if compliance.c is not None and truth.dynamics is None:
+                raise ValueError("a catalogue compliance needs a model with dynamics (masses)")
+            truth = truth.with_compliance(compliance)
+        self._true_model = truth  # with compliance, the arm winds up under gravity (forward applies it)
         self._limits = tuple(
             (round(math.degrees(lo), 9), round(math.degrees(hi), 9)) for lo, hi in self.nominal_model.limits
         )

@@ -238,6 +238,7 @@ class Engine:
             mode=self.plan.identification,
             tolerances=self.plan.tolerances.tolerances(),
             joint_sigma=math.radians(self.plan.joint_noise_deg),
+            model=self.plan.kinematic_model,
         )
 
     async def _stop_all(self) -> None:

@@ -78,6 +78,7 @@ class Plan(BaseModel):
     tolerances: TolerancePlan = TolerancePlan()
     identification: Literal["points", "poses"] = "points"
     joint_noise_deg: float = Field(0.0, ge=0.0, le=1.0)  # read-back noise of the joint angles
+    kinematic_model: Literal["geometric", "compliant", "auto"] = "auto"  # joint compliance under gravity?
 
     @field_validator("configurations_deg", "validation_deg")
     @classmethod
