@@ -158,6 +158,7 @@ def _demo_options(args: argparse.Namespace):
         noise_mm=noise,
         out=Path(args.out),
         progress=not args.no_progress,
+        compliance=args.compliance,
     )
 
 
@@ -325,6 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--noise", help="tracker noise: MM or MM+MM_PER_M (default 0.005+0.0025)")
     d.add_argument("--out", default="arcpose-demo", help="report folder (default arcpose-demo)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.add_argument(
+        "--compliance",
+        action="store_true",
+        help="the sim arm winds up under gravity: compare geometric-only and compliance-aware",
+    )
     d.set_defaults(func=cmd_demo)
 
     pl = sub.add_parser("plan", help="plan calibration configurations for a real cell (arcpose.joints/1)")

@@ -18,14 +18,15 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from metrology.calibration import Calibration
+from metrology.calibration import Calibration, calibrate
+from metrology.kinematics import forward
 from metrology.robot import RobotModel, model_to_dict
 from service import formats, tables
 from service.plots import error_plots
 from service.sequencer.engine import Engine, JobState, RunResult
 from service.sequencer.plan import AutoPlan, Plan, SweepPlan, resolve
 from service.sequencer.sinks import FanoutSink, JsonLinesSink
-from sim.cell import SimCell, make_sim_cell
+from sim.cell import DEFAULT_COMPLIANCE, SimCell, make_sim_cell
 
 DEVICE_TIMEOUT_S = 5.0
 
@@ -41,6 +42,7 @@ class DemoOptions:
     noise_mm: float | tuple[float, float] = (0.005, 0.0025)
     out: Path = Path("arcpose-demo")
     progress: bool = True
+    compliance: bool = False  # the sim arm winds up under gravity; compare geometric and compliant
 
 
 @dataclass
@@ -50,6 +52,7 @@ class DemoResult:
     report: dict[str, Any]
     files: list[Path]
     elapsed_s: float
+    comparison: dict[str, Any] | None = None  # --compliance: geometric-only against compliance-aware
 
 
 def parse_sweep(text: str) -> tuple[int, float]:
@@ -160,7 +163,9 @@ def _write_outputs(
 
 async def run_demo(opts: DemoOptions, robot: RobotModel) -> DemoResult:
     t0 = time.perf_counter()
-    cell = make_sim_cell(robot, seed=opts.seed, noise_mm=opts.noise_mm)
+    cell = make_sim_cell(
+        robot, seed=opts.seed, noise_mm=opts.noise_mm, compliance=DEFAULT_COMPLIANCE if opts.compliance else None
+    )
     await cell.connect(DEVICE_TIMEOUT_S)
     try:
         plan = Plan(
@@ -208,7 +213,40 @@ async def run_demo(opts: DemoOptions, robot: RobotModel) -> DemoResult:
             "planning": resolved.planning_report,
         }
         files += _write_outputs(opts.out, cal, run, report, robot, plan_doc)
+        comparison = _compare(run, cell, plan, opts.out, files) if opts.compliance else None
+        if comparison is not None:
+            report["compliance_comparison"] = {k: v["figures"] for k, v in comparison.items()}
+            formats.write_json(opts.out / "report.json", report)
+        return DemoResult(run, cell, report, files, time.perf_counter() - t0, comparison)
     return DemoResult(run, cell, report, files, time.perf_counter() - t0)
+
+
+def _compare(run: RunResult, cell: SimCell, plan: Plan, out: Path, files: list[Path]) -> dict[str, Any]:
+    """Geometric-only and compliance-aware calibrations on the same points, against the truth too."""
+    sweeps, validation = run.sweeps["calibration"], run.sweeps["validation"]
+    nominal = plan.model()
+    result = {}
+    for kind in ("geometric", "compliant"):
+        cal = calibrate(
+            nominal,
+            sweeps,
+            validation or None,
+            mode=plan.identification,
+            joint_sigma=math.radians(plan.joint_noise_deg),
+            model=kind,
+        )
+        q = cal.validation_fits.joints if cal.validation_fits is not None else cal.fits.joints
+        err = np.linalg.norm(forward(cal.after, q)[:, :3, 3] - forward(cell.true_model, q)[:, :3, 3], axis=1)
+        stats = cal.statistics.get("validation", cal.statistics["calibration"])["after"]["position_mm"]
+        result[kind] = {
+            "calibration": cal,
+            "figures": {
+                "validation_vs_measured_mm": stats,
+                "validation_vs_truth_mm": {"mean": float(err.mean()), "max": float(err.max())},
+            },
+        }
+        files += error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, out / "plots" / kind)
+    return result
 
 
 def print_demo(result: DemoResult, opts: DemoOptions) -> None:
@@ -246,6 +284,17 @@ def print_demo(result: DemoResult, opts: DemoOptions) -> None:
     print(tables.statistics_table(cal.statistics))
     print("\nidentified against the true errors (the true robot re-expressed in the identifiable parameters):")
     print(_truth_table(cal, result.cell)[0])
+    if result.comparison is not None:
+        print("\njoint compliance under gravity: the same points, two models (validation position error, mm)")
+        print(f"{'':22}{'vs measured mean':>18}{'max':>10}{'vs truth mean':>16}{'max':>10}")
+        for kind, v in result.comparison.items():
+            f = v["figures"]
+            print(
+                f"{kind:22}{f['validation_vs_measured_mm']['mean']:18.4f}{f['validation_vs_measured_mm']['max']:10.4f}"
+                f"{f['validation_vs_truth_mm']['mean']:16.4f}{f['validation_vs_truth_mm']['max']:10.4f}"
+            )
+        g, c = (result.comparison[k]["figures"]["validation_vs_truth_mm"] for k in ("geometric", "compliant"))
+        print(f"compliance-aware: {g['mean'] / c['mean']:.1f}x lower mean error, {g['max'] / c['max']:.1f}x lower max")
     print(f"\nwrote {len(result.files)} files to {opts.out}/ (report.json, model_calibrated.json, plots/...)")
     print(f"done in {result.elapsed_s:.1f} s")
 

@@ -22,6 +22,10 @@ from sim.clock import SimClock
 from sim.robot import ModelSource, SimRobot
 from sim.tracker import SimTracker
 
+# Gravity compliance of joints 2, 3 and 5 (rad/N m) for the sim HA-06 with its catalogue masses: it
+# moves the tool by about 0.2-0.5 mm, the plateau a geometric calibration of a real arm ends on.
+DEFAULT_COMPLIANCE = Compliance((2, 3, 5), c=np.array([1.2e-6, 2.0e-6, 6.0e-6]))
+
 
 @dataclass(frozen=True)
 class TrueError:
