@@ -94,13 +94,13 @@ def angle_between(ra: ArrayLike, rb: ArrayLike) -> Array:
 def euler_xyz(r: ArrayLike) -> Array:
     """Angles ``(a, b, c)`` rad with ``R = Rx(a) Ry(b) Rz(c)``, shape ``(..., 3)``.
 
-    At gimbal lock (b = +-90 deg) only a + c or a - c is defined: a is set to 0 there.
+    Accurate up to and at gimbal lock (b = +-90 deg, where a is set to 0 and c takes the rest).
     """
     r = np.asarray(r, dtype=float)
-    b = np.arcsin(np.clip(r[..., 0, 2], -1.0, 1.0))
-    locked = np.hypot(r[..., 1, 2], r[..., 2, 2]) < 1e-12
-    a = np.where(locked, 0.0, np.arctan2(-r[..., 1, 2], r[..., 2, 2]))
-    c = np.where(locked, np.arctan2(r[..., 1, 0], r[..., 1, 1]), np.arctan2(-r[..., 0, 1], r[..., 0, 0]))
+    b = np.arctan2(r[..., 0, 2], np.hypot(r[..., 0, 0], r[..., 0, 1]))
+    a = np.arctan2(-r[..., 1, 2], r[..., 2, 2])
+    ca, sa = np.cos(a), np.sin(a)
+    c = np.arctan2(ca * r[..., 1, 0] + sa * r[..., 2, 0], ca * r[..., 1, 1] + sa * r[..., 2, 1])
     return np.stack([a, b, c], axis=-1)
 
 
@@ -117,12 +117,13 @@ def rpy_matrix(rpy: ArrayLike) -> Array:
 
 
 def matrix_rpy(r: ArrayLike) -> Array:
-    """``(roll, pitch, yaw)`` rad of ``R = Rz(yaw) Ry(pitch) Rx(roll)``; roll = 0 at gimbal lock."""
+    """``(roll, pitch, yaw)`` rad of ``R = Rz(yaw) Ry(pitch) Rx(roll)``; accurate at gimbal lock too
+    (pitch = +-90 deg, where yaw is set to 0 and roll takes the rest)."""
     r = np.asarray(r, dtype=float)
-    pitch = np.arcsin(np.clip(-r[..., 2, 0], -1.0, 1.0))
-    locked = np.hypot(r[..., 2, 1], r[..., 2, 2]) < 1e-12
-    roll = np.where(locked, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
-    yaw = np.where(locked, np.arctan2(-r[..., 0, 1], r[..., 1, 1]), np.arctan2(r[..., 1, 0], r[..., 0, 0]))
+    pitch = np.arctan2(-r[..., 2, 0], np.hypot(r[..., 2, 1], r[..., 2, 2]))
+    yaw = np.arctan2(r[..., 1, 0], r[..., 0, 0])
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    roll = np.arctan2(sy * r[..., 0, 2] - cy * r[..., 1, 2], cy * r[..., 1, 1] - sy * r[..., 0, 1])
     return np.stack([roll, pitch, yaw], axis=-1)
 
 

@@ -206,3 +206,47 @@ def circle_sweep(
     pts = centre + local @ r.T + rng.normal(0.0, sigma_mm, (points, 3))
     pose = _h(r, centre + radius_mm * r[:, 0])
     return pose, ang, pts
+
+
+# --- gravity compliance, written independently of metrology.compliance ---------------------------
+
+# The same catalogue masses as the built-in ha06 (kg; centres of mass in mm in each link's frame,
+# the payload's in {E}), restated here so the generator does not read them from the package.
+HA06_MASSES = [22.0, 14.0, 9.0, 3.5, 2.5, 0.8]
+HA06_COMS = [[0, 0, -120], [280, 0, 0], [90, -220, 0], [0, 0, -60], [0, -30, 0], [0, 0, 40]]
+HA06_PAYLOAD = (4.0, [-120.0, 0.0, -50.0])
+G = np.array([0.0, 0.0, -9.80665])
+
+
+def link_frames(robot: Robot, joints_deg) -> list[np.ndarray]:
+    """Frames of links 1..n and of {E} in the robot base frame (base = identity)."""
+    t = np.eye(4)
+    out = []
+    for link, q in zip(robot.links, joints_deg, strict=True):
+        t = t @ rx(link["alpha"]) @ tx(link["a"]) @ ry(link.get("beta", 0.0)) @ tz(link["d"])
+        t = t @ rz(link.get("theta", 0.0) + q)
+        out.append(t)
+    out.append(t @ rz(robot.tool["phi"]) @ tx(robot.tool["a"]) @ tz(robot.tool["d"]))
+    return out
+
+
+def gravity_torque(robot: Robot, joints_deg, joint: int, masses=HA06_MASSES, coms=HA06_COMS,
+                   payload=HA06_PAYLOAD) -> float:
+    """Gravity torque (N m) on ``joint`` (1-based): z_i . sum_j (r_j - o_i) x m_j g."""
+    frames = link_frames(robot, joints_deg)
+    bodies = [(m, f @ np.r_[c, 1.0]) for m, c, f in zip(masses, coms, frames[:-1], strict=True)]
+    bodies.append((payload[0], frames[-1] @ np.r_[payload[1], 1.0]))
+    o, z = frames[joint - 1][:3, 3], frames[joint - 1][:3, 2]
+    torque = np.zeros(3)
+    for j, (m, r) in enumerate(bodies, start=1):
+        if j >= joint:
+            torque += np.cross((r[:3] - o) * 1e-3, m * G)
+    return float(z @ torque)
+
+
+def compliant_fk(robot: Robot, joints_deg, c: dict[int, float], **masses) -> np.ndarray:
+    """Pose of {E} when joints wind up by c_i tau_i (rad/N m) at the reported angles."""
+    q = np.array(joints_deg, dtype=float)
+    for j, cj in c.items():
+        q[j - 1] += np.degrees(cj * gravity_torque(robot, joints_deg, j, **masses))
+    return robot.fk(q)

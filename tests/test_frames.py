@@ -171,13 +171,6 @@ def _near_lock(to_matrix, eps_list=(3e-12, 1e-11, 1e-10, 1e-9)):
     return worst
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: euler_xyz near (not at) gimbal lock: with 1e-12 < cos(b) < ~1e-8 it takes a and c "
-    "from atan2 of entries of size cos(b), so from_euler_xyz(euler_xyz(R)) misses R by up to "
-    "3e-5 (0.002 deg); taking c from Rx(a)^T R (c = atan2(cos a R10 + sin a R20, cos a R11 + "
-    "sin a R21)) and b = atan2(R02, hypot(R00, R01)) is exact to 1e-15 everywhere",
-)
 def test_euler_xyz_round_trip_near_gimbal_lock():
     def err(a, b, c):
         r = Rotation.from_euler("XYZ", [a, b, c]).as_matrix()
@@ -218,11 +211,6 @@ def test_rpy_round_trip_matrix(r):
     np.testing.assert_allclose(fr.rpy_matrix(fr.matrix_rpy(r)), r, atol=1e-9)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: matrix_rpy near (not at) gimbal lock, 1e-12 < cos(pitch) < ~1e-8: round trip "
-    "misses R by up to 3e-5, as euler_xyz does",
-)
 def test_matrix_rpy_round_trip_near_gimbal_lock():
     def err(roll, pitch, yaw):
         r = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()

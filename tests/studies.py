@@ -1,0 +1,64 @@
+"""Simulation studies shared by the tests (short) and bench/ (long): data from tests/simdata.py only."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import simdata
+from metrology.calibration import calibrate, compliance_terms
+from metrology.kinematics import forward
+from metrology.robot import builtin_model
+from metrology.sweep import Sweep
+
+TRUE_C = {2: 1.2e-6, 3: 2.0e-6, 5: 6.0e-6}  # rad/N m: moves the HA-06 tool by about 0.2-0.5 mm
+ENCODER_DEG = 0.001
+
+
+def _sigma(distance_mm: np.ndarray) -> np.ndarray:
+    return 0.005 + 0.0025 * distance_mm / 1000.0  # 5 um + 2.5 um/m
+
+
+def _sweeps(truth, configs, c, rng, prefix):
+    out = []
+    for k, q0 in enumerate(configs):
+        joints = np.repeat(np.asarray(q0, dtype=float)[None], 6, axis=0)
+        joints[:, -1] += 20.0 * np.arange(6)
+        fk = (lambda q: simdata.compliant_fk(truth, q, c)) if c else truth.fk
+        xyz = np.array([fk(q)[:3, 3] for q in joints])
+        xyz = xyz + rng.normal(size=xyz.shape) * _sigma(np.linalg.norm(xyz, axis=1))[:, None]
+        read = joints + rng.normal(0.0, ENCODER_DEG, joints.shape)
+        out.append(Sweep(f"{prefix}-{k + 1:03d}", np.radians(read), xyz))
+    return out
+
+
+def compliance_case(seed: int, compliant: bool = True, models=("geometric", "compliant"), catalogue_error: float = 0.0,
+                    form: str | None = None, configs: int = 56) -> dict:
+    """One seeded HA-06 case: mean and max validation error against the truth of each model, and
+    the identified compliances with their sigma."""
+    rng = np.random.default_rng(seed)
+    truth = simdata.perturbed(simdata.ha06(), rng)
+    c = {j: v * (1 + 0.2 * rng.uniform(-1, 1)) for j, v in TRUE_C.items()} if compliant else {}
+    cal_cfg, val_cfg = simdata.configurations(rng, configs), simdata.configurations(rng, configs)
+    noise = np.random.default_rng(seed + 10_000)  # the same noise with and without compliance
+    sweeps, validation = _sweeps(truth, cal_cfg, c, noise, "Q1"), _sweeps(truth, val_cfg, c, noise, "Q2")
+    nominal = builtin_model("ha06")
+    if catalogue_error:
+        factors = 1 + catalogue_error * rng.choice([-1.0, 1.0], len(nominal.dynamics.masses) + 1)
+        nominal = nominal.__class__(**{**nominal.__dict__, "dynamics": nominal.dynamics.with_scale(factors)})
+    fk = (lambda q: simdata.compliant_fk(truth, q, c)) if c else truth.fk
+    true_p = np.array([fk(q)[:3, 3] for q in val_cfg])
+    out: dict = {"true_c": c}
+    for kind in models:
+        terms = compliance_terms(nominal, form=form) if kind != "geometric" else None
+        cal = calibrate(nominal, sweeps, validation, joint_sigma=math.radians(ENCODER_DEG), model=kind,
+                        compliance=terms)
+        err = np.linalg.norm(forward(cal.after, np.radians(val_cfg))[:, :3, 3] - true_p, axis=1)
+        res = cal.identification
+        entry = {"mean": float(err.mean()), "max": float(err.max()), "chosen": cal.model_kind}
+        if res.terms is not None and res.terms.form == "catalogue":
+            k = [res.names.index(f"c{j}") for j in TRUE_C]
+            entry["c"], entry["sigma"] = res.values[k], res.sigma[k]
+        out[kind] = entry
+    return out
