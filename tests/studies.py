@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -33,8 +34,14 @@ def _sweeps(truth, configs, c, rng, prefix):
     return out
 
 
-def compliance_case(seed: int, compliant: bool = True, models=("geometric", "compliant"), catalogue_error: float = 0.0,
-                    form: str | None = None, configs: int = 56) -> dict:
+def compliance_case(
+    seed: int,
+    compliant: bool = True,
+    models=("geometric", "compliant"),
+    catalogue_error: float = 0.0,
+    form: str | None = None,
+    configs: int = 56,
+) -> dict:
     """One seeded HA-06 case: mean and max validation error against the truth of each model, and
     the identified compliances with their sigma."""
     rng = np.random.default_rng(seed)
@@ -52,11 +59,14 @@ def compliance_case(seed: int, compliant: bool = True, models=("geometric", "com
     out: dict = {"true_c": c}
     for kind in models:
         terms = compliance_terms(nominal, form=form) if kind != "geometric" else None
-        cal = calibrate(nominal, sweeps, validation, joint_sigma=math.radians(ENCODER_DEG), model=kind,
-                        compliance=terms)
+        t0 = time.perf_counter()
+        cal = calibrate(
+            nominal, sweeps, validation, joint_sigma=math.radians(ENCODER_DEG), model=kind, compliance=terms
+        )
+        seconds = time.perf_counter() - t0
         err = np.linalg.norm(forward(cal.after, np.radians(val_cfg))[:, :3, 3] - true_p, axis=1)
         res = cal.identification
-        entry = {"mean": float(err.mean()), "max": float(err.max()), "chosen": cal.model_kind}
+        entry = {"mean": float(err.mean()), "max": float(err.max()), "chosen": cal.model_kind, "seconds": seconds}
         if res.terms is not None and res.terms.form == "catalogue":
             k = [res.names.index(f"c{j}") for j in TRUE_C]
             entry["c"], entry["sigma"] = res.values[k], res.sigma[k]
