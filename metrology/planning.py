@@ -2,10 +2,13 @@
 
 1. Candidates: random configurations within the joint limits whose whole sweep stays within the
    limits and keeps the reflector in the tracker's view (a cone about the reflector's axis).
-2. Selection by an observability index of the identification Jacobian (raw-point rows, scaled
-   columns): O1 (Borm and Menq: geometric mean of the singular values over sqrt(M)) by default,
-   O3 (smallest singular value) or O4 (noise amplification, s_min^2 / s_max). Greedy D-optimal
-   addition, then exchange passes that keep swapping while the index improves.
+2. Selection from the pool by a criterion on the identification Jacobian (raw-point rows, scaled
+   columns, optionally whitened by the expected point and joint noise): an observability index,
+   O1 (Borm and Menq: geometric mean of the singular values over sqrt(M), i.e. D-optimality) by
+   default, O3 (smallest singular value) or O4 (noise amplification, s_min^2 / s_max); or I, the
+   least mean predicted position variance over a sample of the feasible workspace. Greedy
+   D-optimal addition, then exchange passes that swap each chosen configuration for the pool's
+   best replacement while the criterion improves.
 3. Ordering to cut motion time: nearest neighbour, then 2-opt on the exact (asymmetric) travel
    times of a per-joint trapezoidal profile, slowest joint governing.
 
@@ -130,11 +133,29 @@ def _column_scale(n: int) -> Array:
     return np.where(parameter_is_angle(n), ANGLE_SCALE_MM, 1.0)
 
 
-def _blocks(model: RobotModel, configs: Array, spec: SweepSpec) -> tuple[Array, Array]:
-    """Per-configuration raw-point Jacobian blocks (K, 3m, L) over the identifiable columns."""
+@dataclass(frozen=True)
+class Noise:
+    """What the planner may assume about the measurements, to weigh the candidates by.
+
+    Per-axis point noise ``sigma_mm + sigma_mm_per_m * range`` (range in metres from
+    ``tracker_xyz``, mm in the robot base frame; needed only with ``sigma_mm_per_m``), and
+    read-back noise ``joint_sigma`` (rad) on every joint angle, which moves a point by
+    ``J_q dq`` (the errors-in-variables weighting of :mod:`metrology.identify`).
+    """
+
+    sigma_mm: float = 0.01
+    sigma_mm_per_m: float = 0.0
+    joint_sigma: float = 0.0
+    tracker_xyz: tuple[float, float, float] | None = None
+
+
+def _blocks(model: RobotModel, configs: Array, spec: SweepSpec, noise: Noise | None = None) -> tuple[Array, Array]:
+    """Per-configuration raw-point Jacobian blocks (K, 3m, L) over the identifiable columns (scaled),
+    whitened by ``noise`` if given (else for unit isotropic noise)."""
     k, n = len(configs), model.n_joints
     q = sweep_joints(configs, spec).reshape(-1, n)
-    _, jac = pose_jacobian(model.vector(), n, q)
+    t, jac = pose_jacobian(model.vector(), n, q)
+    full = jac
     jac = jac[:, :3, :].reshape(k, 3 * spec.points, -1)
     scale = _column_scale(n)
     jac = jac / scale
@@ -143,7 +164,21 @@ def _blocks(model: RobotModel, configs: Array, spec: SweepSpec) -> tuple[Array, 
     idx, _ = select_identifiable(
         sample.reshape(-1, jac.shape[-1]) * scale, parameter_names(n), priority_order(n), candidate_mask(model)
     )
-    return jac[:, :, idx], idx
+    blocks = jac[:, :, idx]
+    if noise is None:
+        return blocks, idx
+    sigma = np.full(len(q), noise.sigma_mm, dtype=float)
+    if noise.sigma_mm_per_m:
+        if noise.tracker_xyz is None:
+            raise ValueError("Noise.sigma_mm_per_m needs tracker_xyz")
+        sigma += noise.sigma_mm_per_m * np.linalg.norm(t[:, :3, 3] - np.asarray(noise.tracker_xyz), axis=1) / 1000.0
+    cov = sigma[:, None, None] ** 2 * np.eye(3)
+    if noise.joint_sigma:
+        jq = full[:, :3, [6 + 5 * i + 4 for i in range(n)]]  # d position / d q_i: the theta_i columns
+        cov = cov + noise.joint_sigma**2 * jq @ np.swapaxes(jq, 1, 2)
+    white = np.linalg.inv(np.linalg.cholesky(cov))  # (K m, 3, 3)
+    pts = blocks.reshape(k * spec.points, 3, -1)
+    return (white @ pts).reshape(blocks.shape), idx
 
 
 def _position_weight(model: RobotModel, workspace: Array, idx: Array) -> Array:
@@ -173,15 +208,16 @@ def observability(model: RobotModel, configs: Array, spec: SweepSpec, index: str
     return index_value(sv, len(configs), index)
 
 
-def predicted_position_rms(
-    model: RobotModel, configs: Array, spec: SweepSpec, workspace: Array, sigma_mm: float = 1.0
+def position_error_floor(
+    model: RobotModel, configs: Array, spec: SweepSpec, workspace: Array, noise: Noise | None = None
 ) -> float:
-    """RMS position error (mm) over ``workspace`` that calibrating from sweeps at ``configs`` leaves,
-    for isotropic point noise ``sigma_mm`` (linearised: sqrt(tr(W (J^T J)^-1)) sigma)."""
-    blocks, idx = _blocks(model, configs, spec)
+    """RMS position error of {E}'s origin over ``workspace`` that calibrating from sweeps at
+    ``configs`` leaves, linearised: sqrt(tr(W (J^T J)^-1)); mm with ``noise``, else per unit of an
+    isotropic point noise."""
+    blocks, idx = _blocks(model, configs, spec, noise)
     a = np.einsum("kri,krj->ij", blocks, blocks)
     w = _position_weight(model, workspace, idx)
-    return float(math.sqrt(np.trace(w @ np.linalg.inv(a))) * sigma_mm)
+    return float(math.sqrt(np.trace(w @ np.linalg.inv(a))))
 
 
 class _Criterion:
@@ -198,7 +234,7 @@ class _Criterion:
     def score(self, a: Array) -> Array:
         """Scores of one (L, L) or a stack (T, L, L) of information matrices."""
         if self.index == "O1":
-            return 2.0 * np.log(np.diagonal(np.linalg.cholesky(a), axis1=-2, axis2=-1)).sum(-1)
+            return _logdet(a)
         if self.index == "I":
             return -np.einsum("ij,...ji->...", self.w, np.linalg.inv(a))
         ev = np.linalg.eigvalsh(a)
@@ -209,16 +245,22 @@ class _Criterion:
     def upper(self, a: Array, info: Array, x: Array, rows: int) -> Array:
         if self.index in ("O1", "I"):
             ai = np.linalg.inv(a)
-            # O1: logdet(A + B^T B) - logdet(A) = logdet(I + G) <= tr(G) = tr(A^-1 B^T B), G = B A^-1 B^T.
+            # O1: logdet(A + B^T B) - logdet(A) = logdet(I + G) <= r log(1 + tr(G) / r) (log is concave),
+            #     G = B A^-1 B^T of rank r <= min(rows, L), tr(G) = tr(A^-1 B^T B).
             # I: tr(W A^-1) - tr(W (A + B^T B)^-1) = tr((I + G)^-1 H) <= tr(H) = tr(A^-1 W A^-1 B^T B).
             m = ai if self.index == "O1" else ai @ self.w @ ai
-            return self.score(a) + info.reshape(len(info), -1) @ m.ravel()
+            tr = info.reshape(len(info), -1) @ m.ravel()
+            if self.index == "O1":
+                r = min(rows, len(a))
+                tr = r * np.log1p(np.maximum(tr, 0.0) / r)
+            return self.score(a) + tr
         # O3/O4: l_min(A + B^T B) <= l_min(V^T (A + B^T B) V) for the orthonormal V of A's two smallest
         # eigenvectors (Cauchy interlacing), in closed form for 2 x 2; l_max only grows.
         ev, vec = scipy.linalg.eigh(a, driver="evr", check_finite=False)
-        p = (x @ vec[:, :2]).reshape(len(info), rows, 2)
-        c = np.swapaxes(p, 1, 2) @ p
-        c00, c11, c01 = c[:, 0, 0] + ev[0], c[:, 1, 1] + ev[1], c[:, 0, 1]
+        p = x @ np.ascontiguousarray(vec[:, :2])
+        p0, p1 = p[:, 0].reshape(-1, rows), p[:, 1].reshape(-1, rows)
+        c00, c11 = (p0 * p0).sum(1) + ev[0], (p1 * p1).sum(1) + ev[1]
+        c01 = (p0 * p1).sum(1)
         lmin = 0.5 * (c00 + c11) - np.sqrt(0.25 * (c00 - c11) ** 2 + c01**2)
         return lmin if self.index == "O3" else lmin / math.sqrt(ev[-1])
 
@@ -242,6 +284,38 @@ def _best_addition(
     return best, best_score
 
 
+def _logdet(a: Array) -> Array:
+    return 2.0 * np.log(np.diagonal(np.linalg.cholesky(a), axis1=-2, axis2=-1)).sum(-1)
+
+
+def _greedy_d(info: Array, count: int, a0: Array, chunk: int = 8) -> list[int]:
+    """Greedy D-optimal addition from ``a0``, lazily: logdet of a sum of PSD matrices is submodular,
+    so a candidate's gain at an earlier step bounds its gain now, and only the candidates whose old
+    gain beats the best fresh one are evaluated again."""
+    a = a0.copy()
+    stale = _logdet(a + info) - _logdet(a)
+    free = np.ones(len(info), dtype=bool)
+    chosen: list[int] = []
+    for _ in range(count):
+        base = _logdet(a)
+        bound = np.where(free, stale, -np.inf)
+        while True:
+            cand = np.argsort(-bound)[:chunk]
+            cand = cand[np.isfinite(bound[cand])]
+            fresh = _logdet(a + info[cand]) - base
+            stale[cand] = bound[cand] = fresh
+            i = int(np.argmax(fresh))
+            others = bound.copy()
+            others[cand] = -np.inf
+            if fresh[i] >= others.max():
+                break
+        best = int(cand[i])
+        chosen.append(best)
+        free[best] = False
+        a = a + info[best]
+    return chosen
+
+
 def select(
     model: RobotModel,
     pool: Array,
@@ -250,13 +324,15 @@ def select(
     index: str = "O1",
     passes: int = 5,
     workspace: Array | None = None,
+    noise: Noise | None = None,
 ) -> Array:
     """Indices into ``pool`` of ``count`` configurations that maximise the criterion ``index``.
 
     ``index``: an observability index (``INDICES``: O1, the D-optimal design, by default; O3; O4), or
     ``"I"``, I-optimality: the least mean predicted position variance of {E}'s origin over
     ``workspace`` (configurations, rad; default the pool, a sample of the feasible workspace),
-    i.e. tr(W A^-1) with W the mean of J^T J there.
+    i.e. tr(W A^-1) with W the mean of J^T J there. ``noise`` weighs every point by the noise it
+    will carry (default: the same for all), so quieter configurations count for more.
 
     Greedy D-optimal addition, then up to ``passes`` exchange passes: each chosen configuration in
     turn is swapped for the pool's best replacement while the criterion improves (rank-3m updates;
@@ -266,25 +342,14 @@ def select(
         raise ValueError(f"unknown selection criterion {index!r}; expected one of {CRITERIA}")
     if count > len(pool):
         raise ValueError(f"cannot select {count} configurations from a pool of {len(pool)}")
-    blocks, idx = _blocks(model, pool, spec)
+    blocks, idx = _blocks(model, pool, spec, noise)
     k, rows, lsz = blocks.shape
     x = blocks.reshape(-1, lsz)
     info = np.einsum("kri,krj->kij", blocks, blocks)  # (K, L, L)
     reg = np.eye(lsz) * 1e-9 * np.trace(info.mean(0)) / lsz
-    # Greedy D-optimal start: logdet(I + B A^-1 B^T) for every candidate.
-    a = reg * 1e3
-    chosen: list[int] = []
+    chosen = _greedy_d(info, count, reg * 1e3)
     free = np.ones(k, dtype=bool)
-    for _ in range(count):
-        c = np.linalg.cholesky(np.linalg.inv(a))
-        y = (x @ c).reshape(k, rows, lsz)
-        g = y @ np.swapaxes(y, 1, 2) + np.eye(rows)
-        gain = 2.0 * np.log(np.diagonal(np.linalg.cholesky(g), axis1=1, axis2=2)).sum(1)
-        gain[~free] = -np.inf
-        best = int(np.argmax(gain))
-        chosen.append(best)
-        free[best] = False
-        a = a + info[best]
+    free[chosen] = False
     w = _position_weight(model, pool if workspace is None else workspace, idx) if index == "I" else None
     crit = _Criterion(index, w)
     for _ in range(passes):
