@@ -338,6 +338,8 @@ class ModbusRobot:
         """The field's values (one per joint for ``target``/``actual``)."""
         f = self.map[name]
         c = self._client
+        if c is None:
+            raise Disconnected("robot is not connected")
         first, n = f.span()
         fn = {
             "holding": c.read_holding_registers,
@@ -354,6 +356,8 @@ class ModbusRobot:
     async def write(self, name: str, values: Sequence[float]) -> None:
         f = self.map[name]
         c = self._client
+        if c is None:
+            raise Disconnected("robot is not connected")
         if f.is_bit:
             for a, v in zip(f.addresses(), values, strict=True):
                 await self._request(f"write {name}", c.write_coil, a, bool(v), device_id=f.device_id)

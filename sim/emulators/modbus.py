@@ -103,7 +103,7 @@ class ModbusRobotEmulator:
         self._latched: str | None = None  # heartbeat_lost / target_rejected
         self._delay_s = 0.0
         self._garbage = 0
-        self._refuse_task: asyncio.Task | None = None
+        self._closing = asyncio.Event()
         self.stats: dict[str, Any] = {"moves": [], "stops": 0, "heartbeat_trips": 0, "writes": 0, "reads": 0}
 
     # -- values ---------------------------------------------------------------------------------
@@ -232,7 +232,8 @@ class ModbusRobotEmulator:
 
     async def _action(self, device_id: int, fc: int, start: int, address: int, count: int, regs, set_values):
         if self._delay_s > 0:
-            await asyncio.sleep(self._delay_s)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._closing.wait(), self._delay_s)
         table = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 3: "holding", 6: "holding", 16: "holding"}.get(
             fc, "input" if fc == 4 else None
         )
@@ -299,6 +300,7 @@ class ModbusRobotEmulator:
         self._spawn(self._tick())
 
     async def stop(self) -> None:
+        self._closing.set()  # ends delayed replies now
         for task in list(self._tasks):
             task.cancel()
         for task in list(self._tasks):
@@ -307,6 +309,8 @@ class ModbusRobotEmulator:
         if self._server is not None:
             await self._server.shutdown()
             self._server = None
+        for _ in range(5):  # let pymodbus's request handlers see their connections gone
+            await asyncio.sleep(0)
 
     def _spawn(self, coro) -> asyncio.Task:
         task = asyncio.get_running_loop().create_task(coro)
