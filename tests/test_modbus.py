@@ -141,9 +141,11 @@ def _free_port() -> int:
 class Cell:
     """An emulator and a driver on a free loopback port, inside one event loop."""
 
-    def __init__(self, rtf: float = 10.0, **settings) -> None:
+    def __init__(self, rtf: float = 10.0, heartbeat_timeout_s: float | None = None, **settings) -> None:
         self.port = _free_port()
         self.emu = ModbusRobotEmulator("127.0.0.1", self.port, real_time_factor=rtf)
+        if heartbeat_timeout_s is not None:
+            self.emu.map["handshake"]["heartbeat_timeout_s"] = heartbeat_timeout_s
         self.robot = ModbusRobot(ModbusSettings("127.0.0.1", self.port, **settings))
 
     async def __aenter__(self) -> Cell:
@@ -225,7 +227,7 @@ def test_safety_stop_fails_the_move(kind, error, state):
 
 def test_stop_ends_the_move():
     async def scenario():
-        async with Cell(rtf=2.0) as c:
+        async with Cell(rtf=1.0) as c:
             move = asyncio.create_task(c.robot.move_joints([90, 0, 0, 0, 0, 0], 60, 5))
             await asyncio.sleep(0.2)
             await c.robot.stop(1)
@@ -240,7 +242,7 @@ def test_stop_ends_the_move():
 
 def test_timeout_stops_the_robot():
     async def scenario():
-        async with Cell(rtf=2.0) as c:
+        async with Cell(rtf=1.0) as c:
             t = time.monotonic()
             with pytest.raises(RobotTimeout):
                 await c.robot.move_joints([90, 0, 0, 0, 0, 0], 60, 0.3)
@@ -253,10 +255,10 @@ def test_timeout_stops_the_robot():
     run(scenario())
 
 
-@pytest.mark.parametrize("kind, kw", [("drop", {"refuse_s": 0.3}), ("delay", {"seconds": 1.0}), ("garbage", {})])
+@pytest.mark.parametrize("kind, kw", [("drop", {"refuse_s": 0.2}), ("delay", {"seconds": 1.0}), ("garbage", {})])
 def test_link_faults_are_typed_within_timeout(kind, kw):
     async def scenario():
-        async with Cell(rtf=2.0, request_timeout_s=0.5) as c:
+        async with Cell(rtf=2.0, request_timeout_s=0.3) as c:
             move = asyncio.create_task(c.robot.move_joints([90, 0, 0, 0, 0, 0], 30, 2))
             await asyncio.sleep(0.2)
             c.emu.inject(kind, **kw)
@@ -266,7 +268,7 @@ def test_link_faults_are_typed_within_timeout(kind, kw):
             assert time.monotonic() - t < 2 + 1
             assert c.robot.state is RobotState.DISCONNECTED
             c.emu.inject("reset")
-            await asyncio.sleep(0.35)
+            await asyncio.sleep(0.25)
             await c.robot.connect(2)
             assert c.robot.state is RobotState.UNVERIFIED  # the move was cut off
             await c.robot.joints(1)
@@ -277,7 +279,7 @@ def test_link_faults_are_typed_within_timeout(kind, kw):
 
 def test_silent_client_trips_the_heartbeat():
     async def scenario():
-        async with Cell(rtf=1.0) as c:
+        async with Cell(rtf=1.0, heartbeat_timeout_s=0.3) as c:
             move = asyncio.create_task(c.robot.move_joints([90, 0, 0, 0, 0, 0], 20, 5))
             await asyncio.sleep(0.2)
             assert c.robot._heartbeat is not None

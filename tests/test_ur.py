@@ -52,6 +52,11 @@ def _robot(emu: URControllerProcess, **kw) -> URRobot:
     return URRobot(URSettings(emu.host, **kw))
 
 
+def far(start_deg: float, distance_deg: float) -> float:
+    """A joint-1 target ``distance_deg`` away from ``start_deg``, within +-350 deg."""
+    return start_deg + distance_deg if start_deg + distance_deg <= 350 else start_deg - distance_deg
+
+
 def _moves(emu) -> list:
     return emu.stats()["moves"]
 
@@ -122,7 +127,7 @@ def test_event_loop_stays_responsive_during_a_move(shared):
 
         tasks = [asyncio.create_task(ticker()), asyncio.create_task(reader())]
         t0 = time.monotonic()
-        target = [start[0] + (160 if start[0] < 0 else -160), 0, 0, 0, 0, 0]
+        target = [far(start[0], 160), 0, 0, 0, 0, 0]
         await r.move_joints(target, 40, 10)  # 4.4 simulated seconds, 1.1 s here
         moved_s = time.monotonic() - t0
         done.set()
@@ -211,113 +216,81 @@ def test_connect_to_nothing_fails_typed_within_timeout():
     assert run(scenario()) < 3 + 1
 
 
-@pytest.mark.parametrize(
-    "kind, error, state",
-    [
-        ("protective_stop", ProtectiveStop, RobotState.PROTECTIVE_STOP),
-        ("estop", EmergencyStop, RobotState.ESTOP),
-    ],
-)
-def test_safety_stop_fails_the_move(shared, kind, error, state):
+def test_safety_stops_fail_the_move(shared):
     async def scenario():
         r = _robot(shared)
         await r.connect(10)
+        for kind, error, state in [
+            ("protective_stop", ProtectiveStop, RobotState.PROTECTIVE_STOP),
+            ("estop", EmergencyStop, RobotState.ESTOP),
+        ]:
+            start = await r.joints(2)
+            away = 60 if start[0] < 0 else -60
+            shared.inject(kind, move=shared.stats()["move_count"] + 1, fraction=0.4)
+            t = time.monotonic()
+            with pytest.raises(error):
+                await r.move_joints([start[0] + away, 0, 0, 0, 0, 0], 90, 5)
+            assert time.monotonic() - t < 5 + 1
+            assert r.state is state
+            moves = shared.stats()["move_count"]
+            with pytest.raises(error):  # still stopped: refused before anything is sent
+                await r.move_joints([0] * 6, 30, 5)
+            assert shared.stats()["move_count"] == moves
+            shared.inject("reset")
+            await asyncio.sleep(0.05)
+            assert await r.refresh(2) is RobotState.READY
+        # a protective stop that comes now, during a move
         start = await r.joints(2)
-        shared.inject(kind, move=shared.stats()["move_count"] + 1, fraction=0.4)
-        t = time.monotonic()
-        with pytest.raises(error):
-            await r.move_joints([start[0] + 60, 0, 0, 0, 0, 0], 90, 5)
-        elapsed = time.monotonic() - t
-        assert r.state is state
-        with pytest.raises(error):  # still stopped: refused before anything is sent
-            await r.move_joints([0] * 6, 30, 5)
-        shared.inject("reset")
-        await asyncio.sleep(0.1)
-        assert await r.refresh(2) is RobotState.READY
-        await r.move_joints([10, 0, 0, 0, 0, 0], 90, 5)
-        await r.close(3)
-        return elapsed
-
-    moves = shared.stats()["move_count"]
-    assert run(scenario()) < 5 + 1
-    assert shared.stats()["move_count"] == moves + 2
-
-
-def test_protective_stop_now_during_a_move(shared):
-    async def scenario():
-        r = _robot(shared)
-        await r.connect(10)
-        start = await r.joints(2)
-        move = asyncio.create_task(r.move_joints([start[0] - 90, 0, 0, 0, 0, 0], 60, 5))
-        await asyncio.sleep(0.3)
+        move = asyncio.create_task(r.move_joints([far(start[0], 300), 0, 0, 0, 0, 0], 60, 5))
+        await asyncio.sleep(0.2)
         shared.inject("protective_stop")
         with pytest.raises(ProtectiveStop):
             await move
         shared.inject("reset")
+        await asyncio.sleep(0.05)
+        await r.refresh(2)
+        await r.move_joints([10, 0, 0, 0, 0, 0], 90, 5)
         await r.close(3)
 
     run(scenario())
 
 
-def test_stop_ends_the_move(shared):
+def test_stop_timeout_and_cancellation_stop_the_robot(shared):
     async def scenario():
         r = _robot(shared)
         await r.connect(10)
         start = await r.joints(2)
-        move = asyncio.create_task(r.move_joints([start[0] + 90, 0, 0, 0, 0, 0], 60, 10))
+        # stop(): the move ends part way with MotionStopped
+        move = asyncio.create_task(r.move_joints([far(start[0], 300), 0, 0, 0, 0, 0], 60, 10))
         await asyncio.sleep(0.3)
         await r.stop(2)
         with pytest.raises(MotionStopped):
             await move
         assert r.state is RobotState.READY
         q = await r.joints(2)
-        await r.close(3)
-        return start, q
-
-    stops = shared.stats()["stops"]
-    start, q = run(scenario())
-    assert 1 < q[0] - start[0] < 80  # stopped part way
-    assert shared.stats()["stops"] > stops
-
-
-def test_timeout_commands_a_stop(shared):
-    async def scenario():
-        r = _robot(shared)
-        await r.connect(10)
-        start = await r.joints(2)
+        assert 1 < abs(q[0] - start[0]) < 200
+        # a timeout: RobotTimeout, and the robot is still afterwards
+        stops = shared.stats()["stops"]
         t = time.monotonic()
         with pytest.raises(RobotTimeout):
-            await r.move_joints([start[0] - 90, 0, 0, 0, 0, 0], 60, 0.4)
-        elapsed = time.monotonic() - t
-        await asyncio.sleep(0.2)
+            await r.move_joints([far(q[0], 300), 0, 0, 0, 0, 0], 60, 0.3)
+        assert time.monotonic() - t < 0.3 + 1
+        assert shared.stats()["stops"] > stops
         q1 = await r.joints(2)
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(0.15)
         q2 = await r.joints(2)
-        await r.close(3)
-        return elapsed, q1, q2
-
-    stops = shared.stats()["stops"]
-    elapsed, q1, q2 = run(scenario())
-    assert elapsed < 0.4 + 1
-    assert shared.stats()["stops"] > stops
-    assert abs(q2[0] - q1[0]) < 0.01  # still
-
-
-def test_cancellation_commands_a_stop(shared):
-    async def scenario():
-        r = _robot(shared)
-        await r.connect(10)
-        start = await r.joints(2)
-        move = asyncio.create_task(r.move_joints([start[0] + 90, 0, 0, 0, 0, 0], 60, 10))
-        await asyncio.sleep(0.3)
+        assert abs(q2[0] - q1[0]) < 0.01
+        # cancellation: a stop too
+        stops = shared.stats()["stops"]
+        move = asyncio.create_task(r.move_joints([far(q2[0], 300), 0, 0, 0, 0, 0], 60, 10))
+        await asyncio.sleep(0.2)
         move.cancel()
         with pytest.raises(asyncio.CancelledError):
             await move
+        assert shared.stats()["stops"] > stops
         await r.close(3)
 
-    stops = shared.stats()["stops"]
     run(scenario())
-    assert shared.stats()["stops"] > stops
 
 
 def test_dropped_connection_during_a_move(shared):
@@ -327,7 +300,7 @@ def test_dropped_connection_during_a_move(shared):
         r = _robot(shared)
         await r.connect(10)
         start = await r.joints(2)
-        target = start[0] + (300 if start[0] < 0 else -300)
+        target = far(start[0], 300)
         move = asyncio.create_task(r.move_joints([target, 0, 0, 0, 0, 0], 60, 5))
         await asyncio.sleep(0.3)
         shared.inject("drop", refuse_s=0.6)
@@ -378,7 +351,7 @@ def test_garbled_stream_during_a_move(shared):
         r = _robot(shared)
         await r.connect(10)
         start = await r.joints(2)
-        move = asyncio.create_task(r.move_joints([start[0] + (90 if start[0] < 0 else -90), 0, 0, 0, 0, 0], 30, 2))
+        move = asyncio.create_task(r.move_joints([far(start[0], 300), 0, 0, 0, 0, 0], 30, 2))
         await asyncio.sleep(0.3)
         shared.inject("garbage", n_bytes=300)
         t = time.monotonic()
@@ -421,7 +394,7 @@ def test_watchdog_stops_the_robot_when_arcpose_dies(shared):
         r = _robot(shared)
         await r.connect(10)
         start = await r.joints(2)
-        target = start[0] + (300 if start[0] < 0 else -300)
+        target = far(start[0], 300)
         move = asyncio.create_task(r.move_joints([target, 0, 0, 0, 0, 0], 30, 10))
         await asyncio.sleep(0.3)
         assert r._worker is not None and r._worker.proc is not None

@@ -85,6 +85,8 @@ class Worker:
                         req = json.loads(line)
                         if req.get("op") != "ping":  # a heartbeat, no reply
                             self.handle(req)
+                        if not self.running:
+                            return
             self.tick()
 
     def handle(self, req: dict[str, Any]) -> None:
@@ -293,10 +295,11 @@ _PENDING = object()
 def main() -> None:
     out = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # ur-rtde writes to std::cout; keep it off the reply pipe
-    Worker(out).run()
+    worker = Worker(out)  # kept alive to the end: ur-rtde's destructors disconnect and sleep 0.5 s each
+    worker.run()
     out.flush()
     sys.stderr.flush()
-    os._exit(0)  # without running ur-rtde's destructors (they disconnect and sleep)
+    os._exit(0)  # leave without running those destructors
 
 
 if __name__ == "__main__":
