@@ -414,6 +414,26 @@ def test_watchdog_stops_the_robot_when_arcpose_dies(shared):
     assert abs(q1 - target) > 100  # well short of the target
 
 
+def test_worker_stops_the_robot_when_the_event_loop_hangs(shared):
+    async def scenario():
+        r = _robot(shared, parent_timeout_s=0.5)
+        await r.connect(10)
+        start = await r.joints(2)
+        stops = shared.stats()["stops"]
+        move = asyncio.create_task(r.move_joints([far(start[0], 300), 0, 0, 0, 0, 0], 30, 10))
+        await asyncio.sleep(0.2)
+        time.sleep(0.9)  # the loop hangs: no heartbeats reach the worker
+        with pytest.raises(RobotTimeout, match="silent"):
+            await move
+        assert shared.stats()["stops"] > stops
+        q1 = await r.joints(2)
+        await asyncio.sleep(0.1)
+        assert abs((await r.joints(2))[0] - q1[0]) < 0.01  # still
+        await r.close(3)
+
+    run(scenario())
+
+
 # -- the emulator against an independent RTDE client ---------------------------------------------
 
 

@@ -173,10 +173,14 @@ class ModbusRobotEmulator:
                 self._beat, self._beat_t = beat, now
             timeout = float(self.map["handshake"].get("heartbeat_timeout_s", 1.0))
             if self._beat is not None and now - self._beat_t > timeout and self._latched != "heartbeat_lost":
-                log.warning("Modbus emulator: heartbeat lost; stopping the robot")
-                self.stats["heartbeat_trips"] += 1
-                self._latched = "heartbeat_lost"
-                self._halt()
+                if self._move_task is None:  # nobody is driving it: wait for the next client's heartbeat
+                    log.info("Modbus emulator: heartbeat stopped while idle")
+                    self._beat = None
+                else:
+                    log.warning("Modbus emulator: heartbeat lost during a move; stopping the robot")
+                    self.stats["heartbeat_trips"] += 1
+                    self._latched = "heartbeat_lost"
+                    self._halt()
         stop = self._flag("stop")
         if stop and not self._last_stop:
             self.stats["stops"] += 1
