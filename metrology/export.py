@@ -316,6 +316,18 @@ class JointCorrection:
         return self.corrected_joints - self.nominal_joints
 
 
+def _fk_jacobian(model: RobotModel, q: Array) -> tuple[Array, Array]:
+    """Poses and pose Jacobian at reported joints ``q``: a model with joint compliance is walked at
+    the deflected joints (the deflection's own small derivative is left out of the Jacobian, so
+    Newton still converges, linearly instead of quadratically)."""
+    qe = q
+    if model.compliance is not None:
+        from metrology.compliance import deflection
+
+        qe = q + deflection(model, q)
+    return pose_jacobian(model.vector(), model.n_joints, qe)
+
+
 def _pose_residual(target: Array, t: Array) -> Array:
     return np.concatenate(
         [target[:, :3, 3] - t[:, :3, 3], log_so3(target[:, :3, :3] @ np.swapaxes(t[:, :3, :3], 1, 2))], axis=1
@@ -341,12 +353,11 @@ def ik_newton(
     converged flags and the final residuals (N, 6).
     """
     n = model.n_joints
-    p = model.vector()
     cols = [6 + 5 * i + 4 for i in range(n)]  # d pose / d q_i: the theta_i columns
     q = np.array(start, dtype=float, copy=True)
     its = np.zeros(len(q), dtype=int)
     w = np.array([1.0, 1.0, 1.0, 1000.0, 1000.0, 1000.0])
-    t, jac = pose_jacobian(p, n, q)
+    t, jac = _fk_jacobian(model, q)
     r = _pose_residual(targets, t)
     for _ in range(max_iter):
         active = (np.linalg.norm(r[:, :3], axis=1) > tol_mm) | (np.linalg.norm(r[:, 3:], axis=1) > tol_rad)
@@ -364,14 +375,14 @@ def ik_newton(
         cost = np.linalg.norm(rw, axis=1)
         qa = q[active]
         for _halving in range(12):
-            t_try, jac_try = pose_jacobian(p, n, qa + dq)
+            t_try, jac_try = _fk_jacobian(model, qa + dq)
             r_try = _pose_residual(targets[active], t_try)
             better = np.linalg.norm(r_try * w, axis=1) <= cost
             if better.all():
                 break
             dq[~better] *= 0.5
         else:
-            t_try, jac_try = pose_jacobian(p, n, qa + dq)
+            t_try, jac_try = _fk_jacobian(model, qa + dq)
             r_try = _pose_residual(targets[active], t_try)
         idx = np.flatnonzero(active)
         q[idx] = qa + dq
@@ -419,7 +430,7 @@ def joint_corrections(
     targets = f @ t_nom
     before = _pose_residual(targets, t_cal)
     qc, its, ok, res = ik_newton(cal0, targets, q, max_iter=max_iter)
-    _, jac = pose_jacobian(cal0.vector(), cal0.n_joints, q)
+    _, jac = _fk_jacobian(cal0, q)
     jq = jac[:, :, [6 + 5 * i + 4 for i in range(cal0.n_joints)]] * np.array([1, 1, 1, 1e3, 1e3, 1e3])[None, :, None]
     sv = np.linalg.svd(jq, compute_uv=False)
     lim = calibrated.limits

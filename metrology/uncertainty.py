@@ -49,30 +49,42 @@ class ParameterCovariance:
     def from_identification(cls, result: Identification) -> ParameterCovariance:
         return cls(np.asarray(result.index), np.asarray(result.covariance), tuple(result.names))
 
-    def _scale(self, n: int) -> Array:
-        return np.where(parameter_is_angle(n)[self.index], 180.0 / math.pi, 1.0)
+    def _angle(self, n: int) -> Array:
+        ang = np.zeros(max(int(np.max(self.index)) + 1, 6 + 5 * n + 3), dtype=bool)
+        ang[: 6 + 5 * n + 3] = parameter_is_angle(n)
+        return ang[self.index]
 
     def to_dict(self, n: int) -> dict[str, Any]:
-        """``{"names", "units", "covariance"}`` in mm and degrees (mm^2, mm deg, deg^2)."""
-        s = self._scale(n)
+        """``{"names", "units", "covariance"}`` in mm and degrees (mm^2, mm deg, deg^2).
+
+        Entries past the geometric parameters (e.g. compliance coefficients) keep their own unit,
+        given as ``"other"``."""
+        ang = self._angle(n)
+        geo = np.asarray(self.index) < 6 + 5 * n + 3
+        s = np.where(ang, 180.0 / math.pi, 1.0)
         cov = self.covariance * np.outer(s, s)
-        ang = parameter_is_angle(n)[self.index]
         return {
             "names": list(self.names),
-            "units": ["deg" if a else "mm" for a in ang],
+            "units": ["deg" if a else ("mm" if g else "other") for a, g in zip(ang, geo, strict=True)],
             "covariance": [[float(v) for v in row] for row in cov],
         }
 
     @classmethod
     def from_dict(cls, d: Any, n: int, where: str = "covariance") -> ParameterCovariance:
-        """Inverse of :meth:`to_dict` for a robot of ``n`` joints; InputError names the field."""
+        """Inverse of :meth:`to_dict` for a robot of ``n`` joints; InputError names the field.
+
+        Only the geometric parameters are kept (what :func:`predict` propagates); an entry whose
+        unit is mm or deg must name one of them."""
         if not isinstance(d, dict):
             raise InputError(where, "must be an object with names and covariance")
         names = d.get("names")
         all_names = parameter_names(n)
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
             raise InputError(f"{where}.names", "missing field or not a list of parameter names")
-        unknown = [x for x in names if x not in all_names]
+        units = d.get("units") or ["mm"] * len(names)
+        if not isinstance(units, list) or len(units) != len(names):
+            raise InputError(f"{where}.units", f"must hold one unit per name ({len(names)})")
+        unknown = [x for x, u in zip(names, units, strict=True) if x not in all_names and u in ("mm", "deg")]
         if unknown:
             raise InputError(f"{where}.names", f"unknown parameter {unknown[0]!r} for a {n}-joint robot")
         cov = d.get("covariance")
@@ -86,9 +98,12 @@ class ParameterCovariance:
             raise InputError(f"{where}.covariance", "holds a non-finite number")
         if not np.allclose(c, c.T, rtol=1e-9, atol=0):
             raise InputError(f"{where}.covariance", "must be symmetric")
-        index = np.array([all_names.index(x) for x in names])
+        keep = [i for i, x in enumerate(names) if x in all_names]
+        if not keep:
+            raise InputError(f"{where}.names", "names no geometric parameter")
+        index = np.array([all_names.index(names[i]) for i in keep])
         s = np.where(parameter_is_angle(n)[index], math.pi / 180.0, 1.0)
-        return cls(index, c * np.outer(s, s), tuple(names))
+        return cls(index, c[np.ix_(keep, keep)] * np.outer(s, s), tuple(names[i] for i in keep))
 
 
 @dataclass(frozen=True)
@@ -107,18 +122,33 @@ class PoseUncertainty:
     rotation_bound_rad: Array  # (N,)
 
 
+def _jacobian(model: RobotModel, q: Array) -> tuple[Array, Array]:
+    """Pose Jacobian at reported joints; a compliant model is walked at its deflected joints."""
+    if model.compliance is not None:
+        from metrology.compliance import deflection
+
+        q = q + deflection(model, q)
+    return pose_jacobian(model.vector(), model.n_joints, q)
+
+
 def pose_covariance(model: RobotModel, cov: ParameterCovariance, joints: Array) -> tuple[Array, Array]:
-    """Predicted poses (N, 4, 4) and their covariance ``J C J^T`` (N, 6, 6) from the parameters."""
+    """Predicted poses (N, 4, 4) and their covariance ``J C J^T`` (N, 6, 6) from the parameters.
+
+    Only the geometric parameters (entries of :meth:`RobotModel.vector`) are propagated; a
+    compliance coefficient's share is left out (it is small against the geometry's).
+    """
     q = np.atleast_2d(np.asarray(joints, dtype=float))
-    t, jac = pose_jacobian(model.vector(), model.n_joints, q)
-    j = jac[:, :, cov.index]
-    return t, np.einsum("nij,jk,nlk->nil", j, cov.covariance, j)
+    _, jac = _jacobian(model, q)
+    geo = np.asarray(cov.index) < jac.shape[-1]
+    j = jac[:, :, np.asarray(cov.index)[geo]]
+    c = cov.covariance[np.ix_(geo, geo)]
+    return forward(model, q), np.einsum("nij,jk,nlk->nil", j, c, j)
 
 
 def joint_noise_covariance(model: RobotModel, joints: Array, joint_sigma: float) -> Array:
     """Pose covariance (N, 6, 6) of read-back joint noise ``joint_sigma`` rad (independent joints)."""
     q = np.atleast_2d(np.asarray(joints, dtype=float))
-    _, jac = pose_jacobian(model.vector(), model.n_joints, q)
+    _, jac = _jacobian(model, q)
     jq = jac[:, :, [6 + 5 * i + 4 for i in range(model.n_joints)]]
     return joint_sigma**2 * np.einsum("nij,nkj->nik", jq, jq)
 
