@@ -43,7 +43,7 @@ from drivers.timeouts import check_timeout, with_timeout
 
 log = logging.getLogger(__name__)
 
-UR_JOINT_LIMITS_DEG = ((-360.0, 360.0),) * 6  # UR3e/5e/10e/16e/20e, every joint ±2 turns... ±360°
+UR_JOINT_LIMITS_DEG = ((-360.0, 360.0),) * 6  # the controller's range on every joint of a CB3 / e-Series arm
 STOP_GRACE_S = 0.5  # how long a stop after a timeout or cancellation may take before the worker dies
 POLL_S = 0.05  # state polls (and heartbeats to the worker) during a move
 
@@ -55,7 +55,9 @@ class URSettings:
     ``host``: the controller's address (ur-rtde uses the fixed ports 29999, 30003, 30004).
     ``rtde_frequency_hz``: RTDE data rate asked for (125 suits CB3 and e-Series).
     ``watchdog_hz``: minimum input rate the controller's RTDE watchdog expects; 0 disables it.
-    ``joint_limits_deg``: the limits targets are checked against before they are sent.
+    ``joint_limits_deg``: the limits targets are checked against before they are sent (give the
+    robot model's, or the cell's, when they are tighter than the controller's ±360°).
+    ``max_speed_deg_s``: the fastest joint speed accepted (ur-rtde's own ceiling is 180 deg/s).
     ``acceleration_deg_s2``: moveJ's acceleration of the leading joint.
     ``stop_accel_deg_s2``: stopJ's deceleration (keep a stop shorter than 1/watchdog_hz).
     ``in_position_deg``: largest per-joint difference between target and read-back for "done".
