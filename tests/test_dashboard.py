@@ -258,6 +258,8 @@ def test_job_page_charts_have_data(browser, server, job):
     page.wait_for_function("() => document.querySelector('#points-view').dataset.points === '66'")
     assert view.get_attribute("data-mode") == "3d"
     assert view.locator("canvas").count() >= 1
+    page.evaluate("() => window.scrollTo(0, 0)")
+    _shot(page, "job")
     # Figs. 6-14 each have plotted markers (SVG paths), and their data are finite numbers.
     for n in range(6, 15):
         fig = page.locator(f"[data-figure='{n}']")
@@ -279,7 +281,7 @@ def test_job_page_charts_have_data(browser, server, job):
     with page.expect_download() as dl:
         page.click("button.download[data-file='report.json']")
     assert json.loads(Path(dl.value.path()).read_text())["format"] == "arcpose.report/1"
-    _shot(page, "job")
+    page.add_style_tag(content="header.top { position: static; }")  # not pasted over element shots
     page.locator(".figures-card").screenshot(path=str(SHOTS / "job-figures.png"))
     page.locator(".table4-card").screenshot(path=str(SHOTS / "job-table4.png"))
     # Tablet width: one column, nothing wider than the screen.

@@ -171,11 +171,11 @@ export class PointsView {
     const three = this.mode === "3d";
     const [a, b] = this.mode === "xz" ? ["x", "z"] : this.mode === "yz" ? ["y", "z"] : ["x", "y"];
     const layout = baseLayout("", {
-      margin: { l: 10, r: 10, t: 10, b: 10 },
+      margin: { l: 10, r: 10, t: 34, b: 10 },
       height: 420,
       hovermode: "closest",
       uirevision: this.mode,
-      legend: { orientation: "h", x: 0, y: 0, yanchor: "bottom", font: { size: 11 } },
+      legend: { orientation: "h", x: 0, y: 1, yanchor: "bottom", font: { size: 11 } },
     });
     if (three) {
       layout.scene = {
