@@ -6,8 +6,8 @@
    rank-revealing Gram-Schmidt in a fixed priority order (base, tool, links from the base out);
    every dropped parameter is reported with the kept ones it is a combination of.
 3. Solve by Levenberg-Marquardt, weighted by the pose covariances (or the point noise).
-4. Report values, standard deviations (scaled up by the reduced chi-square when the fit is worse
-   than the noise explains) and the condition number.
+4. Report values, standard deviations (scaled by the reduced chi-square, the a-posteriori variance
+   factor) and the condition number.
 
 Units: mm and rad throughout.
 """
@@ -279,7 +279,9 @@ def identify(
     sv = np.linalg.svd(js / np.linalg.norm(js, axis=0), compute_uv=False)
     dof = r.size - idx.size
     chi2 = float(cost / dof) if dof > 0 else float("nan")
-    cov = np.linalg.inv(js.T @ js) * np.outer(scale, scale) * max(1.0, chi2 if np.isfinite(chi2) else 1.0)
+    # Scaled by the a-posteriori variance factor (the reduced chi-square): honest both when the noise
+    # was over-estimated (e.g. the pooled sigma also holds encoder noise) and when the model misfits.
+    cov = np.linalg.inv(js.T @ js) * np.outer(scale, scale) * (chi2 if np.isfinite(chi2) and dof >= 10 else 1.0)
     sigma = np.sqrt(np.diag(cov))
     model = nominal.with_vector(p[:g]).with_compliance(None)
     if compliance is not None:
