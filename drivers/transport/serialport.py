@@ -85,6 +85,7 @@ class SerialTransport(StreamTransport):
         self.options = dict(options or {})
         self._link: _Link | None = None
         self._executor: ThreadPoolExecutor | None = None
+        self._previous: _Link | None = None  # the last link closed, until its reader has ended
 
     @property
     def is_open(self) -> bool:
@@ -102,6 +103,11 @@ class SerialTransport(StreamTransport):
         return port
 
     async def _open_link(self) -> None:
+        # The reader of an aborted link may still be inside a read: let it end first, or it
+        # could take the first bytes meant for the new link (same device).
+        previous, self._previous = self._previous, None
+        while previous is not None and previous.reader.is_alive():
+            await asyncio.sleep(0.005)
         loop = asyncio.get_running_loop()
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"arcpose-serial-tx {self.name}")
         future = loop.run_in_executor(executor, self._make_port)
@@ -125,6 +131,13 @@ class SerialTransport(StreamTransport):
         if link is not None:
             link.closed = True
             link.stop.set()
+            cancel = getattr(link.port, "cancel_read", None)
+            if cancel is not None:
+                try:
+                    cancel()  # wakes a posix read at once
+                except Exception:
+                    pass
+            self._previous = link
         return link, executor
 
     async def _close_link(self) -> None:
@@ -162,5 +175,7 @@ class SerialTransport(StreamTransport):
             await asyncio.get_running_loop().run_in_executor(executor, write)
         except serial.SerialTimeoutException as exc:
             raise TransportTimeout(f"{self.name}: write timed out") from exc
-        except (serial.SerialException, OSError) as exc:
-            raise TransportClosed(f"{self.name}: link broken while writing: {exc}") from exc
+        except Exception as exc:
+            # SerialException or OSError; pyserial can also fail with TypeError or
+            # AttributeError when the reader thread closes a broken port during the write.
+            raise TransportClosed(f"{self.name}: link broken while writing: {exc!r}") from exc
