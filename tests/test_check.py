@@ -1,0 +1,185 @@
+"""Drift check on the simulated cell, the export/check commands, and provenance with recompute.
+
+The calibration checked here is measured on the same simulated cell through the sequencer's
+Engine, as a job would; the check then runs its own short job through the Engine.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import numpy as np
+import pytest
+
+from metrology import planning
+from metrology.robot import model_to_dict
+from service import export_cli, formats
+from service.sequencer.engine import Engine, JobState
+from service.sequencer.plan import AutoPlan, Plan, resolve
+from service.sequencer.sinks import MemorySink
+from sim.cell import make_sim_cell
+
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """A calibration of sim cell SEED from a 30-configuration Engine job; files of it."""
+    cell = make_sim_cell("ha06", seed=SEED, connected=True)
+    plan = Plan(
+        robot="ha06",
+        auto=AutoPlan(count=30, validation_count=8, seed=SEED, tracker_at_mm=cell.tracker_position_mm()),
+    )
+    sink = MemorySink()
+    engine = Engine(cell.robot, cell.tracker, resolve(plan), sink, sleep=cell.clock.spend)
+    result = asyncio.run(engine.run())
+    assert result.state == JobState.SUCCEEDED
+    cal = result.calibration
+    folder = tmp_path_factory.mktemp("cal")
+    report = {**formats.report_dict(cal), "covariance": export_cli.covariance_dict(cal)}
+    formats.write_json(folder / "model.json", model_to_dict(cal.after))
+    formats.write_json(folder / "report.json", report)
+    return {"cal": cal, "plan": plan, "sink": sink, "folder": folder, "cell": cell}
+
+
+def run(model, cov=None, **cell_kw):
+    cell = make_sim_cell("ha06", seed=SEED, connected=True, **cell_kw)
+    spec = planning.SweepSpec(6, math.radians(20))
+    configs = export_cli.check_configurations(model, 8, spec, cell.tracker_position_mm())
+    return asyncio.run(export_cli.run_check(model, cell.robot, cell.tracker, configs, cov=cov, sleep=cell.clock.spend))
+
+
+def test_check_of_a_fresh_calibration_is_still_good(calibrated):
+    cal = calibrated["cal"]
+    from metrology.uncertainty import ParameterCovariance
+
+    cov = ParameterCovariance.from_identification(cal.identification)
+    doc = run(cal.after, cov)
+    assert doc["format"] == "arcpose.check/1" and doc["verdict"] == "still-good"
+    s = doc["summary"]
+    assert s["n"] == 8 and len(doc["poses"]) == 8
+    assert s["position_mm"]["max"] < export_cli.DEFAULT_THRESHOLD_MM
+    assert s["base_shift_mm"] < 0.05  # the tracker has not moved
+    assert s["bound_includes"] == "parameter covariance + measurement"
+    assert doc["plan"]["configurations_deg"] and doc["model_sha256"]
+
+
+def test_check_detects_drift_and_the_nominal_model(calibrated):
+    cal = calibrated["cal"]
+    cell = make_sim_cell("ha06", seed=SEED)
+    drifted = export_cli.drifted(cell.robot.true_model, "a2=0.3,theta3=0.01")
+    doc = run(cal.after, true_model=drifted)
+    assert doc["verdict"] == "recalibrate"
+    assert doc["summary"]["position_mm"]["max"] > 0.15
+    assert run(cell.nominal_model.with_base(cal.after.base))["verdict"] == "recalibrate"
+
+
+def test_check_after_the_tracker_moved_registers_the_base_again(calibrated):
+    cal = calibrated["cal"]
+    base = calibrated["cell"].base_in_sensor
+    from metrology.frames import rot_z, transform
+
+    moved = transform(rot_z(0.02), [30.0, -20.0, 5.0]) @ base
+    doc = run(cal.after, base_in_sensor=moved)
+    s = doc["summary"]
+    assert s["stored_base_position_mm"]["max"] > 10.0
+    assert s["base_shift_mm"] > 10.0
+    assert doc["verdict"] == "still-good"
+
+
+def test_check_configurations_are_in_view_and_sensitive(calibrated):
+    model = calibrated["cal"].after
+    at = calibrated["cell"].tracker_position_mm()
+    spec = planning.SweepSpec(6, math.radians(20))
+    q = export_cli.check_configurations(model, 8, spec, at, pool=300)
+    assert q.shape == (8, 6)
+    view = planning.View(at, math.radians(25.0))
+    assert planning.feasible(model.with_base(np.zeros(6)), q, spec, view).all()
+    rng = np.random.default_rng(0)
+    m0 = model.with_base(np.zeros(6))
+    pool = planning.candidates(m0, 300, spec, view, rng)
+    random_index = np.mean(
+        [planning.observability(m0, pool[rng.choice(300, 8, replace=False)], spec) for _ in range(10)]
+    )
+    assert planning.observability(m0, q, spec) > random_index
+
+
+def test_check_command(calibrated, tmp_path, capsys):
+    folder = calibrated["folder"]
+    out = tmp_path / "check.json"
+    rc = export_cli.main(
+        [
+            "check",
+            str(folder / "model.json"),
+            "--report",
+            str(folder / "report.json"),
+            "--seed",
+            str(SEED),
+            "-o",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["verdict"] == "still-good" and doc["cell"] == f"sim-{SEED}"
+    assert "verdict: still-good" in capsys.readouterr().out
+    rc = export_cli.main(["check", str(folder / "model.json"), "--seed", str(SEED), "--drift", "a2=0.4"])
+    assert rc == export_cli.EXIT_RECALIBRATE
+    assert export_cli.main(["check", str(folder / "model.json"), "--threshold-mm", "-1"]) == 2
+    assert export_cli.main(["check", str(folder / "model.json"), "--drift", "zz=1"]) == 2
+    assert "zz" in capsys.readouterr().err
+
+
+def test_export_command_every_format(calibrated, tmp_path):
+    folder = calibrated["folder"]
+    model, report = str(folder / "model.json"), str(folder / "report.json")
+    for fmt, name in (("urdf", "m.urdf"), ("ur-kinematics", "m.yaml"), ("dh-csv", "m.csv")):
+        if fmt == "ur-kinematics":
+            assert export_cli.main(["export", model, "--to", fmt, "-o", str(tmp_path / name)]) == 0
+            continue
+        assert export_cli.main(["export", model, "--to", fmt, "--report", report, "-o", str(tmp_path / name)]) == 0
+    assert (tmp_path / "m.urdf").read_text().startswith("<?xml")
+    assert "identified" in (tmp_path / "m.csv").read_text()
+    pts = tmp_path / "joints.json"
+    formats.write_json(pts, formats.joints_to_dict(np.radians([[10, 20, 30, 40, 50, 60], [0, 30, -20, 10, 40, 0]])))
+    assert (
+        export_cli.main(
+            ["export", model, "--to", "joint-correction", "--points", str(pts), "-o", str(tmp_path / "jc.json")]
+        )
+        == 0
+    )
+    jc = json.loads((tmp_path / "jc.json").read_text())
+    assert jc["summary"]["n"] == 2 and jc["summary"]["converged"] == 2
+    assert (
+        export_cli.main(["export", model, "--to", "accuracy-map", "--report", report, "-o", str(tmp_path / "map.json")])
+        == 0
+    )
+    assert (tmp_path / "map.png").stat().st_size > 10_000
+    # Without a covariance, no accuracy map; a bad joints file names itself.
+    assert export_cli.main(["export", model, "--to", "accuracy-map", "-o", str(tmp_path / "x.json")]) == 2
+    formats.write_json(pts, {"format": "arcpose.joints/1", "joints_deg": [[0, 0, 0, 0, 0, 999]]})
+    assert export_cli.main(["export", model, "--to", "joint-correction", "--points", str(pts)]) == 2
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_provenance_recompute_gives_the_same_model(calibrated):
+    cal, sink, plan = calibrated["cal"], calibrated["sink"], calibrated["plan"]
+    cell = calibrated["cell"]
+    resolved_plan = resolve(plan).plan.model_dump(mode="json")
+    points = [dict(d) for k, d in sink.events if k == "point"]
+    prov = export_cli.provenance(
+        resolved_plan,
+        points,
+        export_cli.used_passes(sink.events),
+        export_cli.device_identity(cell.robot, "sim"),
+        export_cli.device_identity(cell.tracker, "sim"),
+        model_to_dict(cal.after),
+    )
+    prov = json.loads(json.dumps(prov))  # as stored
+    assert prov["format"] == "arcpose.provenance/1" and prov["arcpose_version"]
+    assert prov["devices"]["tracker"]["class"].endswith("SimTracker")
+    again = export_cli.recompute(prov)
+    assert export_cli.same_model(model_to_dict(again.after), model_to_dict(cal.after))
+    assert export_cli.model_digest(model_to_dict(again.after)) == prov["model_sha256"]
