@@ -97,7 +97,7 @@ class JobRequest(BaseModel):
             tolerances=self.tolerances,
             identification=self.identification,
             joint_noise_deg=self.joint_noise_deg,
-            model=self.model,
+            kinematic_model=self.model,
         )
 
 
