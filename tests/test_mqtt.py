@@ -1,0 +1,341 @@
+"""MQTT events against real brokers: the machine's Mosquitto on 127.0.0.1:1883, and private
+``mosquitto`` processes on free ports that are restarted while a job runs.
+
+Skipped when no broker can be had, except in CI (CI=1), where a missing broker fails.
+Every test publishes under its own random topic prefix and clears its retained messages.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+aiomqtt = pytest.importorskip("aiomqtt")
+
+from service.mqtt import MqttPublisher, MqttSettings, PublisherSink  # noqa: E402
+from service.sequencer.engine import Engine, JobState  # noqa: E402
+from service.sequencer.plan import Plan, resolve  # noqa: E402
+from service.sequencer.sinks import FanoutSink, MemorySink  # noqa: E402
+from sim.cell import make_sim_cell  # noqa: E402
+
+MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _need(ok: bool, why: str) -> None:
+    if not ok:
+        if os.environ.get("CI"):
+            pytest.fail(why)
+        pytest.skip(why)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Broker:
+    """A private mosquitto on a free loopback port, optionally with persistence."""
+
+    def __init__(self, tmp: Path, persistent: bool = False) -> None:
+        self.port = free_port()
+        self.tmp = tmp
+        self.conf = tmp / "mosquitto.conf"
+        lines = [f"listener {self.port} 127.0.0.1", "allow_anonymous true"]
+        if persistent:
+            lines += ["persistence true", f"persistence_location {tmp}/", "autosave_interval 1"]
+        self.conf.write_text("\n".join(lines) + "\n")
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(
+            [MOSQUITTO, "-c", str(self.conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        end = time.monotonic() + 5
+        while not _port_open(self.port):
+            if time.monotonic() > end or self.proc.poll() is not None:
+                raise RuntimeError("private mosquitto did not start")
+            time.sleep(0.02)
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            self.proc.wait(5)
+        self.proc = None
+
+
+@pytest.fixture
+def broker(tmp_path):
+    _need(MOSQUITTO is not None, "no mosquitto binary")
+    b = Broker(tmp_path)
+    b.start()
+    yield b
+    b.stop(signal.SIGKILL)
+
+
+@pytest.fixture
+def persistent_broker(tmp_path):
+    _need(MOSQUITTO is not None, "no mosquitto binary")
+    b = Broker(tmp_path, persistent=True)
+    b.start()
+    yield b
+    b.stop(signal.SIGKILL)
+
+
+@pytest.fixture
+def machine_broker():
+    _need(_port_open(1883), "no MQTT broker on 127.0.0.1:1883")
+    return 1883
+
+
+def prefix() -> str:
+    return f"arcpose-test-{uuid.uuid4().hex[:10]}"
+
+
+async def retained(port: int, topic: str, wait_s: float = 1.0) -> dict[str, dict]:
+    """The retained messages under ``topic`` (a filter), as {topic: JSON}."""
+    out: dict[str, dict] = {}
+    async with aiomqtt.Client("127.0.0.1", port, identifier=f"reader-{uuid.uuid4().hex[:8]}") as c:
+        await c.subscribe(topic, qos=1)
+        try:
+            async with asyncio.timeout(wait_s):
+                async for m in c.messages:
+                    if m.retain and m.payload:
+                        out[str(m.topic)] = json.loads(m.payload)
+        except TimeoutError:
+            pass
+    return out
+
+
+async def clear_retained(port: int, topics) -> None:
+    async with aiomqtt.Client("127.0.0.1", port) as c:
+        for t in topics:
+            await c.publish(t, b"", qos=1, retain=True)
+
+
+class Collector:
+    """A subscriber that keeps (re)connecting and records every message it gets."""
+
+    def __init__(self, port: int, topic: str, client_id: str | None = None, persistent: bool = False) -> None:
+        self.port, self.filter, self.persistent = port, topic, persistent
+        self.client_id = client_id or f"collector-{uuid.uuid4().hex[:8]}"
+        self.messages: list[tuple[str, dict, bool]] = []
+        self.subscribed = asyncio.Event()
+        self.task: asyncio.Task | None = None
+
+    async def _run(self) -> None:
+        while True:
+            try:
+                async with aiomqtt.Client(
+                    "127.0.0.1", self.port, identifier=self.client_id, clean_session=not self.persistent
+                ) as c:
+                    await c.subscribe(self.filter, qos=1)
+                    self.subscribed.set()
+                    async for m in c.messages:
+                        if m.payload:
+                            self.messages.append((str(m.topic), json.loads(m.payload), bool(m.retain)))
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.05)
+
+    async def start(self) -> None:
+        self.task = asyncio.create_task(self._run())
+        await asyncio.wait_for(self.subscribed.wait(), 5)
+
+    async def stop(self) -> None:
+        self.task.cancel()
+        await asyncio.gather(self.task, return_exceptions=True)
+
+
+def settings(port: int, pre: str, **kw) -> MqttSettings:
+    return MqttSettings(port=port, topic_prefix=pre, reconnect_min_s=0.05, reconnect_max_s=0.5, **kw)
+
+
+# -- against the machine's broker ------------------------------------------------------------------
+def test_events_state_progress_result_on_the_machine_broker(machine_broker):
+    pre = prefix()
+
+    async def main():
+        pub = MqttPublisher(settings(machine_broker, pre), "cell-1", version="test")
+        col = Collector(machine_broker, f"{pre}/#")
+        await col.start()
+        pub.emit("job-1", "state", {"state": "queued"}, 1)  # before start: queued, sent on connect
+        await pub.start()
+        pub.emit("job-1", "state", {"state": "running", "reason": None, "done": 0, "total": 2}, 2)
+        for k in range(3):
+            pub.emit("job-1", "point", {"sweep": "Q1-001", "point": k, "progress": {"done": 0, "total": 2}}, 3 + k)
+        pub.emit("job-1", "checkpoint", {"sweep": "Q1-001", "done": 1, "total": 2}, 6)
+        pub.emit("job-1", "state", {"state": "succeeded", "reason": None, "done": 2, "total": 2}, 7)
+        pub.emit("job-1", "result", {"state": "succeeded", "skipped": [], "error": None}, 8)
+        assert await pub.wait_idle(10)
+        await asyncio.sleep(0.3)
+        got = await retained(machine_broker, f"{pre}/#")
+        await pub.stop()
+        after = await retained(machine_broker, f"{pre}/cell-1/status")
+        await col.stop()
+        await clear_retained(machine_broker, set(got) | set(after))
+        return pub, col, got, after
+
+    pub, col, got, after = asyncio.run(main())
+    base = f"{pre}/cell-1"
+    events = [m for t, m, _ in col.messages if t == f"{base}/jobs/job-1/events"]
+    assert [e["event_id"] for e in events] == [1, 2, 3, 4, 5, 6, 7, 8]
+    assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
+    assert events[0]["kind"] == "state" and events[0]["cell"] == "cell-1" and events[0]["job_id"] == "job-1"
+    assert got[f"{base}/status"]["status"] == "online"
+    assert got[f"{base}/state"]["state"] == "succeeded" and got[f"{base}/state"]["event_id"] == 7
+    assert got[f"{base}/jobs/job-1/state"]["state"] == "succeeded"
+    assert got[f"{base}/jobs/job-1/progress"]["progress"] == {"done": 2, "total": 2}
+    assert got[f"{base}/jobs/job-1/result"]["result"]["state"] == "succeeded"
+    assert after[f"{base}/status"]["status"] == "offline"  # a clean stop says so itself
+    assert pub.connects == 1 and pub.pending == 0
+
+
+def test_last_will_is_offline_when_the_service_dies(machine_broker):
+    pre = prefix()
+    script = textwrap.dedent(
+        f"""
+        import asyncio, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from service.mqtt import MqttPublisher, MqttSettings
+
+        async def main():
+            pub = MqttPublisher(MqttSettings(port={machine_broker}, topic_prefix={pre!r}), "cell-9")
+            await pub.start()
+            await asyncio.wait_for(pub.connected.wait(), 10)
+            print("ready", flush=True)
+            await asyncio.sleep(60)
+
+        asyncio.run(main())
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        topic = f"{pre}/cell-9/status"
+        assert asyncio.run(retained(machine_broker, topic))[topic]["status"] == "online"
+        proc.kill()
+        proc.wait(5)
+        deadline = time.monotonic() + 10
+        status = None
+        while time.monotonic() < deadline:
+            status = asyncio.run(retained(machine_broker, topic, 0.3)).get(topic, {}).get("status")
+            if status == "offline":
+                break
+        assert status == "offline"
+    finally:
+        proc.kill()
+        asyncio.run(clear_retained(machine_broker, [f"{pre}/cell-9/status"]))
+
+
+def test_a_full_queue_drops_progress_never_state():
+    pub = MqttPublisher(MqttSettings(queue_limit=10), "c")
+    pub.emit("j", "state", {"state": "running"}, 1)
+    for k in range(50):
+        pub.emit("j", "point", {"point": k, "progress": {"done": 0, "total": 1}}, 2 + k)
+    pub.emit("j", "state", {"state": "succeeded"}, 99)
+    kinds = [i.kind for i in pub._outbox]
+    assert kinds.count("state") == 6  # two state events x (events, job state, cell state)
+    assert len(kinds) <= 10 + 6 and pub.dropped > 0
+    pub.emit("j", "point", {"bad": float("nan")}, 100)  # never raises, NaN becomes null
+
+
+# -- broker restarts during a job ------------------------------------------------------------------
+def _job(cell, configs: int = 10) -> tuple[Engine, MemorySink]:
+    q = [[10.0 * k - 40, -20 + 3 * k, 10, 5 * k, 30, 0] for k in range(configs)]
+    plan = Plan(robot="ha06", configurations_deg=q, settle_s=0.2)
+    mem = MemorySink()
+    return plan, mem
+
+
+async def _run_job_with_restart(port: int, pre: str, restart, persistent_subscriber: Collector | None):
+    cell = make_sim_cell("ha06", seed=3, connected=True, real_time_factor=40.0)
+    plan, mem = _job(cell)
+    pub = MqttPublisher(settings(port, pre, publish_timeout_s=1.0), "cell-r")
+    await pub.start()
+    await asyncio.wait_for(pub.connected.wait(), 5)
+    sink = FanoutSink(mem, PublisherSink(pub, "job-r"))
+    engine = Engine(cell.robot, cell.tracker, resolve(plan), sink, sleep=cell.clock.spend, identify=False)
+    job = asyncio.create_task(engine.run())
+    while len(mem.events) < 25:
+        await asyncio.sleep(0.01)
+    await asyncio.to_thread(restart)
+    result = await job
+    assert result.state == JobState.SUCCEEDED
+    assert await pub.wait_idle(15), f"{pub.pending} messages still queued: {pub.last_error}"
+    return pub, mem
+
+
+def test_broker_restart_without_persistence_retained_state_is_correct(broker):
+    pre = prefix()
+
+    def restart():
+        broker.stop(signal.SIGKILL)  # everything the broker held is gone
+        time.sleep(0.5)
+        broker.start()
+
+    async def main():
+        pub, mem = await _run_job_with_restart(broker.port, pre, restart, None)
+        got = await retained(broker.port, f"{pre}/#")
+        await pub.stop()
+        return pub, mem, got
+
+    pub, mem, got = asyncio.run(main())
+    assert pub.connects >= 2
+    base = f"{pre}/cell-r"
+    states = [i for i, (k, _) in enumerate(mem.events) if k == "state"]
+    last_state_id = states[-1] + 1  # PublisherSink numbers events 1, 2, ...
+    assert got[f"{base}/status"]["status"] == "online"
+    assert got[f"{base}/state"]["state"] == "succeeded" and got[f"{base}/state"]["event_id"] == last_state_id
+    assert got[f"{base}/jobs/job-r/state"]["event_id"] == last_state_id
+    assert got[f"{base}/jobs/job-r/result"]["result"]["state"] == "succeeded"
+    assert got[f"{base}/jobs/job-r/progress"]["progress"]["done"] == 10
+
+
+def test_broker_restart_no_state_change_is_lost(persistent_broker):
+    """A persistent subscriber (its session kept by the broker across a clean restart) receives
+    every state change, in order, although the broker went away in the middle of the job."""
+    pre = prefix()
+
+    def restart():
+        persistent_broker.stop(signal.SIGTERM)  # a clean restart: mosquitto saves its sessions
+        time.sleep(0.5)
+        persistent_broker.start()
+
+    async def main():
+        col = Collector(persistent_broker.port, f"{pre}/cell-r/jobs/+/events", "scheduler-1", persistent=True)
+        await col.start()
+        pub, mem = await _run_job_with_restart(persistent_broker.port, pre, restart, col)
+        await asyncio.sleep(1.0)
+        await pub.stop()
+        await col.stop()
+        return pub, mem, col
+
+    pub, mem, col = asyncio.run(main())
+    assert pub.connects >= 2
+    sent = [(i + 1, d["state"]) for i, (k, d) in enumerate(mem.events) if k == "state"]
+    got = []
+    for _, m, _ in col.messages:
+        if m["kind"] == "state" and (m["event_id"], m["data"]["state"]) not in got:
+            got.append((m["event_id"], m["data"]["state"]))
+    assert got == sent
+    ids = {m["event_id"] for _, m, _ in col.messages}
+    assert ids == set(range(1, len(mem.events) + 1))  # every event, QoS 1 at least once
