@@ -272,3 +272,77 @@ def test_joint_correction_of_the_nominal_model_is_zero_and_fitted_frame_helps():
     assert fitted.residual_mm[ok].max() < 1e-6
     with pytest.raises(ValueError, match="frame"):
         export.joint_corrections(cal, nom, q, frame="world")
+
+
+# -- the API router --------------------------------------------------------------------------------
+@pytest.fixture
+def export_api(tmp_path, ha06_calibration):
+    """The exports router on a fresh store holding two models: one whose covariance is in its
+    statistics, one made by a job whose report carries it."""
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service import export_cli, formats
+    from service.api import problems
+    from service.api.deps import Context
+    from service.api.routes import exports
+    from service.settings import Settings
+    from service.store import Store
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", data_dir=tmp_path)
+    store = Store(settings.database_url)
+    cal = ha06_calibration
+    model = model_to_dict(cal.after)
+    cov = export_cli.covariance_dict(cal)
+    with_stats = store.add_model(model, "calibration", {**cal.statistics, "covariance": cov})
+    plain = store.add_model(model_to_dict(builtin_model("ur5e")), "upload", None)
+    job, _ = store.create_job("cell-1", "ha06", {"robot": "ha06"}, "test", "hash")
+    from_job = store.add_model(model, f"job:{job['id']}", cal.statistics)
+    report = {**formats.report_dict(cal), "covariance": cov}
+    store.save_result(job["id"], {"report": report, "model": model}, from_job)
+    app = FastAPI()
+    problems.install(app)
+    app.include_router(exports.router)
+    app.state.ctx = Context(settings, store, None, None, None)
+    with TestClient(app) as client:
+        yield client, {"stats": with_stats, "plain": plain, "job": from_job}
+    store.close()
+
+
+def test_api_export_formats(export_api):
+    client, ids = export_api
+    r = client.get(f"/v1/models/{ids['job']}/export", params={"format": "urdf"})
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/xml")
+    assert "attachment" in r.headers["content-disposition"]
+    yourdfpy.URDF.load(io.StringIO(r.text), build_scene_graph=False, load_meshes=False)
+    r = client.get(f"/v1/models/{ids['plain']}/export", params={"format": "ur-kinematics"})
+    assert r.status_code == 200 and yaml.safe_load(r.text)["kinematics"]["shoulder"]["z"] == 0.1625
+    r = client.get(f"/v1/models/{ids['job']}/export", params={"format": "dh-csv"})
+    rows = {row["name"]: row for row in csv.DictReader(io.StringIO(r.text))}
+    assert rows["a2"]["sigma"] and rows["a2"]["status"] == "identified"
+    r = client.get(f"/v1/models/{ids['job']}/export", params={"format": "joint-correction", "grid": 2})
+    assert r.json()["summary"]["n"] == 64
+    assert client.get(f"/v1/models/{ids['plain']}/export", params={"format": "pdf"}).status_code == 422
+    r = client.get("/v1/models/nope/export", params={"format": "urdf"})
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+
+
+def test_api_uncertainty_and_accuracy_map(export_api):
+    client, ids = export_api
+    body = {"format": "arcpose.joints/1", "joints_deg": [[10, 20, 30, 40, 50, 60], [0, 0, 0, 0, 30, 0]]}
+    for key in ("stats", "job"):
+        r = client.post(f"/v1/models/{ids[key]}/uncertainty", json=body)
+        assert r.status_code == 200, r.text
+        poses = r.json()["poses"]
+        assert len(poses) == 2 and 0 < poses[0]["uncertainty"]["position_bound_mm"] < 0.1
+        assert len(poses[0]["covariance"]) == 6
+    r99 = client.post(f"/v1/models/{ids['job']}/uncertainty", json=body, params={"level": 0.99}).json()
+    assert r99["poses"][0]["uncertainty"]["position_bound_mm"] > poses[0]["uncertainty"]["position_bound_mm"]
+    r = client.post(f"/v1/models/{ids['plain']}/uncertainty", json=body)
+    assert r.status_code == 409
+    bad = {"format": "arcpose.joints/1", "joints_deg": [[0, 0, 0, 0, 0, 999]]}
+    assert client.post(f"/v1/models/{ids['job']}/uncertainty", json=bad).status_code == 422
+    r = client.get(f"/v1/models/{ids['job']}/accuracy-map", params={"count": 50})
+    assert r.status_code == 200 and r.json()["summary"]["n"] == 50
+    r = client.get(f"/v1/models/{ids['stats']}/export", params={"format": "accuracy-map"})
+    assert r.status_code == 200 and r.json()["format"] == "arcpose.accuracy_map/1"
