@@ -63,6 +63,8 @@ class Broker:
         lines = [f"listener {self.port} 127.0.0.1", "allow_anonymous true"]
         if persistent:
             lines += ["persistence true", f"persistence_location {tmp}/", "autosave_interval 1"]
+        if hasattr(os, "geteuid") and os.geteuid() == 0:
+            lines.append("user root")  # else mosquitto drops to its own user, which cannot write tmp_path
         self.conf.write_text("\n".join(lines) + "\n")
         self.proc: subprocess.Popen | None = None
 
@@ -157,6 +159,7 @@ class Collector:
                 await asyncio.sleep(0.05)
 
     async def start(self) -> None:
+        self.subscribed.clear()
         self.task = asyncio.create_task(self._run())
         await asyncio.wait_for(self.subscribed.wait(), 5)
 
@@ -311,25 +314,30 @@ def test_broker_restart_without_persistence_retained_state_is_correct(broker):
 
 
 def test_broker_restart_no_state_change_is_lost(persistent_broker):
-    """A persistent subscriber (its session kept by the broker across a clean restart) receives
-    every state change, in order, although the broker went away in the middle of the job."""
+    """A scheduler with a persistent session is away while the broker restarts in the middle of a
+    job and comes back only after the job: it still receives every event, state changes in order.
+    What it missed can only have come through the publisher's queue and the broker's session."""
     pre = prefix()
+    col = Collector(persistent_broker.port, f"{pre}/cell-r/jobs/+/events", "scheduler-1", persistent=True)
+    loop_holder = {}
 
     def restart():
+        asyncio.run_coroutine_threadsafe(col.stop(), loop_holder["loop"]).result(5)
         persistent_broker.stop(signal.SIGTERM)  # a clean restart: mosquitto saves its sessions
         time.sleep(0.5)
         persistent_broker.start()
 
     async def main():
-        col = Collector(persistent_broker.port, f"{pre}/cell-r/jobs/+/events", "scheduler-1", persistent=True)
+        loop_holder["loop"] = asyncio.get_running_loop()
         await col.start()
         pub, mem = await _run_job_with_restart(persistent_broker.port, pre, restart, col)
+        await col.start()  # the same client id: the broker hands over what it kept
         await asyncio.sleep(1.0)
         await pub.stop()
         await col.stop()
-        return pub, mem, col
+        return pub, mem
 
-    pub, mem, col = asyncio.run(main())
+    pub, mem = asyncio.run(main())
     assert pub.connects >= 2
     sent = [(i + 1, d["state"]) for i, (k, d) in enumerate(mem.events) if k == "state"]
     got = []
