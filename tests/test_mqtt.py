@@ -347,3 +347,78 @@ def test_broker_restart_no_state_change_is_lost(persistent_broker):
     assert got == sent
     ids = {m["event_id"] for _, m, _ in col.messages}
     assert ids == set(range(1, len(mem.events) + 1))  # every event, QoS 1 at least once
+
+
+# -- credentials and TLS ---------------------------------------------------------------------------
+OPENSSL = shutil.which("openssl")
+MOSQUITTO_PASSWD = shutil.which("mosquitto_passwd")
+
+
+@pytest.fixture
+def tls_broker(tmp_path):
+    """A private mosquitto with TLS (a throw-away CA, server certificate for 127.0.0.1) and a
+    password file; anonymous clients refused."""
+    _need(MOSQUITTO is not None and OPENSSL is not None and MOSQUITTO_PASSWD is not None, "no mosquitto/openssl")
+
+    def run(*args: str) -> None:
+        subprocess.run(args, cwd=tmp_path, check=True, capture_output=True)
+
+    run(OPENSSL, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt",
+        "-days", "1", "-subj", "/CN=arcpose-test-ca")  # fmt: skip
+    run(OPENSSL, "req", "-newkey", "rsa:2048", "-nodes", "-keyout", "server.key", "-out", "server.csr",
+        "-subj", "/CN=localhost")  # fmt: skip
+    (tmp_path / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    run(OPENSSL, "x509", "-req", "-in", "server.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+        "-out", "server.crt", "-days", "1", "-extfile", "san.ext")  # fmt: skip
+    run(MOSQUITTO_PASSWD, "-b", "-c", "passwd", "cell", "s3cret-pass")
+    b = Broker(tmp_path)
+    b.conf.write_text(
+        b.conf.read_text().replace("allow_anonymous true", "allow_anonymous false")
+        + f"cafile {tmp_path}/ca.crt\ncertfile {tmp_path}/server.crt\nkeyfile {tmp_path}/server.key\n"
+        + f"password_file {tmp_path}/passwd\n"
+    )
+    b.start()
+    yield b, tmp_path / "ca.crt"
+    b.stop(signal.SIGKILL)
+
+
+def test_tls_and_credentials(tls_broker):
+    b, ca = tls_broker
+    pre = prefix()
+
+    async def main():
+        good = MqttPublisher(
+            settings(b.port, pre, tls=True, ca_file=ca, username="cell", password="s3cret-pass"), "cell-t"
+        )
+        await good.start()
+        await asyncio.wait_for(good.connected.wait(), 10)
+        good.emit("job-t", "state", {"state": "running"}, 1)
+        assert await good.wait_idle(10)
+        bad = MqttPublisher(settings(b.port, pre, tls=True, ca_file=ca, username="cell", password="wrong"), "cell-u")
+        await bad.start()
+        bad.emit("job-u", "state", {"state": "running"}, 1)
+        await asyncio.sleep(1.0)
+        untrusted = MqttPublisher(settings(b.port, pre, tls=True, username="cell", password="s3cret-pass"), "cell-v")
+        await untrusted.start()
+        await asyncio.sleep(1.0)
+        seen = {}
+        import ssl
+
+        ctx = ssl.create_default_context(cafile=str(ca))
+        async with aiomqtt.Client("127.0.0.1", b.port, username="cell", password="s3cret-pass", tls_context=ctx) as c:
+            await c.subscribe(f"{pre}/#", qos=1)
+            try:
+                async with asyncio.timeout(1.0):
+                    async for m in c.messages:
+                        seen[str(m.topic)] = json.loads(m.payload)
+            except TimeoutError:
+                pass
+        for p in (good, bad, untrusted):
+            await p.stop(1.0)
+        return good, bad, untrusted, seen
+
+    good, bad, untrusted, seen = asyncio.run(main())
+    assert good.connects == 1 and seen[f"{pre}/cell-t/jobs/job-t/state"]["state"] == "running"
+    assert bad.connects == 0 and bad.pending == 3 and bad.last_error  # refused, nothing lost: still queued
+    assert untrusted.connects == 0 and untrusted.last_error  # the server's certificate is not trusted
+    assert f"{pre}/cell-u/status" not in seen
