@@ -655,6 +655,29 @@ def used_passes(events: list[tuple[str, dict[str, Any]]]) -> dict[str, int]:
     return {d["sweep"]: int(d["pass"]) for kind, d in events if kind == "pose"}
 
 
+def provenance_from_store(store: Any, job_id: str, model_dict: dict[str, Any] | None = None, cell: Any = None) -> dict:
+    """The provenance record of a stored job: its plan, every raw point, the passes its poses came
+    from and (given the cell) the drivers' identifiers."""
+    job = store.get_job(job_id)
+    if job is None:
+        raise KeyError(job_id)
+    points, offset = [], 0
+    while True:
+        page, total = store.points(job_id, 5000, offset)
+        points += [{k: v for k, v in p.items() if k != "id"} for p in page]
+        offset += len(page)
+        if not page or offset >= total:
+            break
+    used = {p["sweep"]: int(p["pass"]) for p in store.poses(job_id)}
+    devices = {"robot": {"driver": job.get("robot")}, "tracker": {}}
+    if cell is not None:
+        devices = {
+            "robot": device_identity(cell.robot, getattr(cell, "robot_driver", "")),
+            "tracker": device_identity(cell.tracker, getattr(cell, "tracker_driver", "")),
+        }
+    return provenance(job["plan"], points, used, devices["robot"], devices["tracker"], model_dict)
+
+
 def same_model(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Whether two ``arcpose.robot/1`` documents are the same model, number for number."""
     return model_digest(a) == model_digest(b)

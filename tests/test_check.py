@@ -183,3 +183,63 @@ def test_provenance_recompute_gives_the_same_model(calibrated):
     again = export_cli.recompute(prov)
     assert export_cli.same_model(model_to_dict(again.after), model_to_dict(cal.after))
     assert export_cli.model_digest(model_to_dict(again.after)) == prov["model_sha256"]
+
+
+def test_a_stored_job_result_recomputes_to_the_same_model(tmp_path):
+    """End to end: a job on the service's sim cell stores points, poses and its model; the
+    recompute endpoint rebuilds the calibration from the stored raw points and plan alone."""
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service.api import problems
+    from service.api.deps import Context
+    from service.api.routes import exports
+    from service.devices import build_cell
+    from service.jobs import CellRunner, JobRequest
+    from service.settings import Settings
+    from service.store import Store
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", data_dir=tmp_path)
+    store = Store(settings.database_url)
+
+    async def run_job():
+        cell = build_cell(settings)
+        await cell.connect(5.0)
+        runner = CellRunner(store, cell, tmp_path, 5.0)
+        await runner.start()
+        req = JobRequest(
+            robot="ha06",
+            configurations={"planned": {"count": 10, "pool": 40}},
+            validation={"planned": {"count": 3, "pool": 40}},
+            sweep={"points": 4, "step_deg": 20},
+            settle_s=0,
+        )
+        plan = req.plan(model_to_dict(cell.model))
+        job, _ = store.create_job(cell.name, "ha06", plan.model_dump(mode="json"), "test", req.body_hash())
+        runner.wake()
+        for _ in range(600):
+            state = store.get_job(job["id"])["state"]
+            if state in ("succeeded", "failed", "cancelled", "interrupted"):
+                break
+            await asyncio.sleep(0.1)
+        await runner.shutdown()
+        await cell.close(5.0)
+        return cell, store.get_job(job["id"])
+
+    cell, job = asyncio.run(run_job())
+    assert job["state"] == "succeeded", job["error"]
+    app = FastAPI()
+    problems.install(app)
+    app.include_router(exports.router)
+    app.state.ctx = Context(settings, store, cell, None, None)
+    with TestClient(app) as client:
+        r = client.post(f"/v1/models/{job['model_id']}/recompute")
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["same"] is True and out["max_difference"] == {"mm": 0.0, "deg": 0.0}
+        assert out["points"] >= 13 * 4
+        other = store.add_model(model_to_dict(cell.model), "upload")
+        assert client.post(f"/v1/models/{other}/recompute").status_code == 409
+    prov = export_cli.provenance_from_store(store, job["id"], None, cell)
+    assert prov["devices"]["robot"]["driver"] == "sim" and prov["plan"]["sweep"]["points"] == 4
+    store.close()

@@ -24,7 +24,14 @@ from metrology.uncertainty import ParameterCovariance, accuracy_map
 from service import formats
 from service.api.deps import Ctx, Reader
 from service.api.problems import Problem
-from service.export_cli import export_text, predicted_poses_with_uncertainty, report_covariance
+from service.export_cli import (
+    export_text,
+    model_digest,
+    predicted_poses_with_uncertainty,
+    provenance_from_store,
+    recompute,
+    report_covariance,
+)
 
 router = APIRouter(prefix="/v1", tags=["exports"])
 
@@ -60,6 +67,17 @@ class PredictedPose(BaseModel):
 class PredictedPoses(BaseModel):
     format: Literal["arcpose.poses/1"]
     poses: list[PredictedPose]
+
+
+class RecomputeOut(BaseModel):
+    model_id: str
+    job_id: str
+    same: bool = Field(description="whether the recomputed model equals the stored one, number for number")
+    stored_sha256: str
+    recomputed_sha256: str
+    max_difference: dict[str, float] = Field(description="largest |stored - recomputed| of lengths (mm), angles (deg)")
+    points: int
+    recomputed: dict[str, Any] = Field(description="the recomputed model, arcpose.robot/1")
 
 
 class AccuracyPoint(PoseUncertaintyOut):
@@ -159,3 +177,41 @@ async def model_accuracy_map(
     m, model, report = await run_in_threadpool(_stored, ctx, model_id)
     cov = _covariance(m, model, report)
     return await run_in_threadpool(lambda: accuracy_map(model, cov, None, level, count, seed))
+
+
+def _recompute(ctx: Ctx, model_id: str) -> RecomputeOut:
+    import math
+
+    from metrology.robot import model_to_dict, parameter_is_angle
+    from service.store.models import Result
+
+    m = ctx.store.get_model(model_id)
+    if m is None:
+        raise Problem(404, f"no model {model_id!r}")
+    with ctx.store.session() as s:
+        r = s.scalars(select(Result).where(Result.model_id == model_id)).first()
+        job_id = r.job_id if r is not None else None
+    if job_id is None:
+        raise Problem(409, f"model {model_id!r} was not measured by a job here: no raw points to recompute from")
+    prov = provenance_from_store(ctx.store, job_id, m["model"], getattr(ctx, "cell", None))
+    again = model_to_dict(recompute(prov).after)
+    stored, new = model_from_dict(m["model"]), model_from_dict(again)
+    d = abs(stored.vector() - new.vector())
+    ang = parameter_is_angle(stored.n_joints)
+    return RecomputeOut(
+        model_id=model_id,
+        job_id=job_id,
+        same=model_digest(again) == model_digest(m["model"]),
+        stored_sha256=model_digest(m["model"]),
+        recomputed_sha256=model_digest(again),
+        max_difference={"mm": float(d[~ang].max()), "deg": float(math.degrees(d[ang].max()))},
+        points=len(prov["points"]),
+        recomputed=again,
+    )
+
+
+@router.post("/models/{model_id}/recompute", response_model=RecomputeOut, responses={404: {}, 409: {}})
+async def recompute_model(model_id: str, ctx: Ctx, _: Reader) -> RecomputeOut:
+    """Recompute a job's calibration from its stored raw points and plan, and compare the result
+    with the stored model."""
+    return await run_in_threadpool(_recompute, ctx, model_id)
