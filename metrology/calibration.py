@@ -166,9 +166,17 @@ def _subset(fits: PoseFits, keep: np.ndarray) -> PoseFits:
     )
 
 
-def _held_out_error(model: RobotModel, fits: PoseFits) -> float:
-    """Mean position error (mm) of a model against measured poses it was not fitted to."""
-    return float(np.linalg.norm(forward(model, fits.joints)[:, :3, 3] - fits.poses[:, :3, 3], axis=1).mean())
+def _held_out_errors(model: RobotModel, fits: PoseFits) -> np.ndarray:
+    """Position errors (mm) of a model against measured poses it was not fitted to."""
+    return np.linalg.norm(forward(model, fits.joints)[:, :3, 3] - fits.poses[:, :3, 3], axis=1)
+
+
+def _compliance_helps(e_geo: np.ndarray, e_comp: np.ndarray) -> bool:
+    """The compliant model predicts held-out poses better, beyond chance: at least 5 % lower mean
+    error, and lower squared errors pose by pose by more than two standard errors."""
+    d = e_geo**2 - e_comp**2
+    significant = d.mean() > 2.0 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else False
+    return bool(e_comp.mean() < AUTO_GAIN * e_geo.mean() and significant)
 
 
 def compliance_terms(
@@ -202,7 +210,7 @@ def calibrate(
     ``model``: ``"geometric"``, ``"compliant"`` (geometry plus joint compliance under gravity,
     ``compliance`` or :func:`compliance_terms` of the nominal model), or ``"auto"``: fit both and
     keep the compliant one only if it predicts the validation set (or, without one, held-out
-    sweeps in 5-fold cross-validation) at least 5 % better.
+    sweeps in 5-fold cross-validation) at least 5 % better, beyond chance (paired test).
     """
     if mode not in ("points", "poses"):
         raise ValueError(f"unknown identification mode {mode!r}")
@@ -230,17 +238,18 @@ def calibrate(
         geo = identify(rigid, data)
         comp = identify(rigid, data, compliance=terms)
         if vfits is not None:
-            e_geo, e_comp, how = _held_out_error(geo.model, vfits), _held_out_error(comp.model, vfits), "validation"
+            e_geo, e_comp = _held_out_errors(geo.model, vfits), _held_out_errors(comp.model, vfits)
+            how = "validation"
         else:
             e_geo, e_comp = _cross_validate(rigid, sweeps, fits, mode, s, joint_sigma, terms)
             how = f"{CV_FOLDS}-fold cross-validation"
-        keep = e_comp < AUTO_GAIN * e_geo
+        keep = _compliance_helps(e_geo, e_comp)
         result = comp if keep else geo
         selection.update(
             {
                 "chosen": "compliant" if keep else "geometric",
                 "by": how,
-                "mean_error_mm": {"geometric": e_geo, "compliant": e_comp},
+                "mean_error_mm": {"geometric": float(e_geo.mean()), "compliant": float(e_comp.mean())},
             }
         )
     else:
@@ -263,8 +272,8 @@ def _cross_validate(
     sigma: float,
     joint_sigma: float,
     terms: ComplianceTerms,
-) -> tuple[float, float]:
-    """Mean held-out position error (mm) of the geometric and the compliant fit over folds."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out position errors (mm) of the geometric and the compliant fit over the folds."""
     folds = np.arange(len(sweeps)) % CV_FOLDS
     errors = {"geometric": [], "compliant": []}
     for f in range(CV_FOLDS):
@@ -274,6 +283,6 @@ def _cross_validate(
         sub = [s for s, k in zip(sweeps, train, strict=True) if k]
         data = _data(_subset(fits, train), sub, mode, sigma, joint_sigma)
         held = _subset(fits, ~train)
-        errors["geometric"].append(_held_out_error(identify(rigid, data).model, held))
-        errors["compliant"].append(_held_out_error(identify(rigid, data, compliance=terms).model, held))
-    return float(np.mean(errors["geometric"])), float(np.mean(errors["compliant"]))
+        errors["geometric"].append(_held_out_errors(identify(rigid, data).model, held))
+        errors["compliant"].append(_held_out_errors(identify(rigid, data, compliance=terms).model, held))
+    return np.concatenate(errors["geometric"]), np.concatenate(errors["compliant"])
