@@ -362,6 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example", help="write the shipped example files (simulated HA-06 sweeps)")
     e.add_argument("-o", "--out", default="arcpose-example", help="folder to write (default arcpose-example)")
     e.set_defaults(func=cmd_example)
+
+    from service import cli_robot
+
+    cli_robot.register(sub)  # arcpose robot joints|move
     return p
 
 
