@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -53,10 +54,22 @@ class Cell:
         }
 
 
-RobotFactory = Callable[[DeviceSettings, RobotModel], Robot]
-TrackerFactory = Callable[[DeviceSettings], Tracker]
-ROBOT_DRIVERS: dict[str, RobotFactory] = {}
-TRACKER_DRIVERS: dict[str, TrackerFactory] = {}
+def _robot(dev: DeviceSettings, model: RobotModel) -> Robot:
+    """A real robot driver; joint limits always come from the cell's robot model."""
+    from drivers.robots import make_robot
+
+    if not dev.host:
+        raise ValueError(f"[robot] driver {dev.driver!r} needs a host")
+    limits = [(math.degrees(lo), math.degrees(hi)) for lo, hi in model.limits]
+    return make_robot(dev.driver, dev.host, port=dev.port, map=dev.map, joint_limits_deg=limits, **dev.options)
+
+
+def _tracker(dev: DeviceSettings) -> Tracker:
+    from drivers.trackers import make_tracker
+
+    if not dev.url:
+        raise ValueError(f"[tracker] driver {dev.driver!r} needs a url (tcp://HOST:PORT, socket://... or a device)")
+    return make_tracker(dev.driver, dev.url, **dev.options)
 
 
 def build_cell(settings: Settings) -> Cell:
@@ -75,16 +88,8 @@ def build_cell(settings: Settings) -> Cell:
         return Cell(settings.cell, model, sim.robot, sim.tracker, "sim", "sim", at, sim.clock.spend, sim)
     if settings.robot.driver == "sim" or settings.tracker.driver == "sim":
         raise ValueError("mixing a sim device with a real one is not supported: set both drivers")
-    try:
-        robot = ROBOT_DRIVERS[settings.robot.driver](settings.robot, model)
-    except KeyError:
-        raise ValueError(f"unknown robot driver {settings.robot.driver!r}; known: {sorted(ROBOT_DRIVERS)}") from None
-    try:
-        tracker = TRACKER_DRIVERS[settings.tracker.driver](settings.tracker)
-    except KeyError:
-        raise ValueError(
-            f"unknown tracker driver {settings.tracker.driver!r}; known: {sorted(TRACKER_DRIVERS)}"
-        ) from None
+    robot = _robot(settings.robot, model)
+    tracker = _tracker(settings.tracker)
     return Cell(
         settings.cell, model, robot, tracker, settings.robot.driver, settings.tracker.driver, settings.tracker.at_mm
     )
