@@ -3,7 +3,7 @@ Playwright, against a real ``arcpose serve`` subprocess on a free port with the 
 temporary SQLite database and data folder, and two tokens (read + operate, and read only).
 
 Without Chromium or Playwright the tests are skipped, except in CI (``CI`` set), where they fail.
-Screenshots of every page are written to docs/screenshots/.
+Screenshots of every page are taken (written to docs/screenshots/ with ARCPOSE_SCREENSHOTS=1).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +21,13 @@ import httpx
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHOTS = ROOT / "docs" / "screenshots"
+# Screenshots go to docs/screenshots/ when ARCPOSE_SCREENSHOTS=1 (to refresh the README's), else to a
+# temporary folder, so a test run leaves the working tree clean.
+SHOTS = (
+    ROOT / "docs" / "screenshots"
+    if os.environ.get("ARCPOSE_SCREENSHOTS")
+    else Path(tempfile.mkdtemp(prefix="arcpose-shots-"))
+)
 EXAMPLES = ROOT / "service" / "examples"
 CHROMIUM = os.environ.get("ARCPOSE_CHROMIUM", "/usr/bin/chromium")
 OPERATE = "operate-token-for-the-dashboard-test"
