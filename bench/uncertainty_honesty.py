@@ -14,7 +14,11 @@ the position error and on the rotation angle, and we count how often the error l
   parameter-only bound too, to show why the measurement's share must be included.
 
 The baseline of every fraction is the nominal 95 %; the per-seed spread shows how much of the
-pooled figure is luck (all poses of one seed share one parameter error).
+pooled figure is luck (all poses of one seed share one parameter error, so one seed's poses are
+in or out together: 20 seeds pin the pooled figure down to about +-2.4 %, one standard error).
+Measured here: seeds 0-19 give 92.1 % (position vs truth, se 2.4), 96.2 % (rotation), 93.2 %
+(position vs measured); ``--seeds 200 --first-seed 1000`` gives 95.1 % (se 0.4), 93.9 % (se 1.0)
+and 94.8 % (se 0.2), and 6.8 % for the wrong, parameter-only bound against measured poses.
 
     python bench/uncertainty_honesty.py [--seeds N] [--first-seed S] [--check]
 """
