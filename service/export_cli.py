@@ -372,6 +372,31 @@ async def run_check(
     return doc
 
 
+async def run_check_job(
+    cell: Any,
+    model: RobotModel,
+    sink: Any = None,
+    cov: ParameterCovariance | None = None,
+    configs: int = 8,
+    threshold_mm: float = DEFAULT_THRESHOLD_MM,
+    points: int = 6,
+    step_deg: float = 20.0,
+    seed: int = 0,
+    device_timeout_s: float = 5.0,
+) -> dict[str, Any]:
+    """A check job on a service cell (:class:`service.devices.Cell`): plan, measure, assess.
+
+    ``sink`` receives the engine's events (a StoreSink for a stored job)."""
+    spec = planning.SweepSpec(points, math.radians(step_deg))
+    at = cell.tracker_at_mm or tracker_in_base_mm(model)
+    q = await asyncio.to_thread(check_configurations, model, configs, spec, at, seed)
+    doc = await run_check(
+        model, cell.robot, cell.tracker, q, points, step_deg, threshold_mm, cov, cell.sleep, sink, device_timeout_s
+    )
+    doc["cell"] = cell.name
+    return doc
+
+
 def _sim_cell(args: argparse.Namespace, model: RobotModel):
     from service.demo import parse_noise
     from sim.cell import make_sim_cell

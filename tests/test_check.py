@@ -243,3 +243,27 @@ def test_a_stored_job_result_recomputes_to_the_same_model(tmp_path):
     prov = export_cli.provenance_from_store(store, job["id"], None, cell)
     assert prov["devices"]["robot"]["driver"] == "sim" and prov["plan"]["sweep"]["points"] == 4
     store.close()
+
+
+def test_check_job_on_a_service_cell(calibrated, tmp_path):
+    """The job kind's entry point: a service Cell (sim devices), events to a sink."""
+    from service.devices import build_cell
+    from service.settings import Settings
+
+    cal = calibrated["cal"]
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", sim={"seed": SEED})
+    cell = build_cell(settings)
+    sink = MemorySink()
+
+    async def main():
+        await cell.connect(5.0)
+        try:
+            return await export_cli.run_check_job(cell, cal.after, sink)
+        finally:
+            await cell.close(5.0)
+
+    doc = asyncio.run(main())
+    assert doc["cell"] == "cell-1" and doc["summary"]["n"] == 8
+    assert sink.kinds().count("pose") == 8 and sink.kinds()[-1] == "result"
+    # The service's sim cell of the same seed is the same truth: the calibration still holds.
+    assert doc["verdict"] == "still-good", doc["summary"]

@@ -296,6 +296,10 @@ def export_api(tmp_path, ha06_calibration):
     cov = export_cli.covariance_dict(cal)
     with_stats = store.add_model(model, "calibration", {**cal.statistics, "covariance": cov})
     plain = store.add_model(model_to_dict(builtin_model("ur5e")), "upload", None)
+    five = model_to_dict(builtin_model("ha06"))
+    five["links"], five["joint_limits_deg"] = five["links"][:5], five["joint_limits_deg"][:5]
+    five.pop("dynamics", None), five.pop("compliance", None)
+    seven = store.add_model({**five, "name": "five"}, "upload", None)
     job, _ = store.create_job("cell-1", "ha06", {"robot": "ha06"}, "test", "hash")
     from_job = store.add_model(model, f"job:{job['id']}", cal.statistics)
     report = {**formats.report_dict(cal), "covariance": cov}
@@ -305,7 +309,7 @@ def export_api(tmp_path, ha06_calibration):
     app.include_router(exports.router)
     app.state.ctx = Context(settings, store, None, None, None)
     with TestClient(app) as client:
-        yield client, {"stats": with_stats, "plain": plain, "job": from_job}
+        yield client, {"stats": with_stats, "plain": plain, "job": from_job, "seven": seven}
     store.close()
 
 
@@ -323,6 +327,8 @@ def test_api_export_formats(export_api):
     r = client.get(f"/v1/models/{ids['job']}/export", params={"format": "joint-correction", "grid": 2})
     assert r.json()["summary"]["n"] == 64
     assert client.get(f"/v1/models/{ids['plain']}/export", params={"format": "pdf"}).status_code == 422
+    r = client.get(f"/v1/models/{ids['seven']}/export", params={"format": "ur-kinematics"})
+    assert r.status_code == 422 and "6 joints" in r.json()["detail"]
     r = client.get("/v1/models/nope/export", params={"format": "urdf"})
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
 

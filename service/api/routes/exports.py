@@ -19,6 +19,7 @@ from fastapi.responses import Response
 from pydantic import BaseModel, Field
 from sqlalchemy import select
 
+from metrology.errors import InputError
 from metrology.robot import RobotModel, check_joints, model_from_dict
 from metrology.uncertainty import ParameterCovariance, accuracy_map
 from service import formats
@@ -142,7 +143,12 @@ def export_model(
     if format == "accuracy-map":
         cov = _covariance(m, model, report)
         report = {**(report or {}), "covariance": cov.to_dict(model.n_joints)}
-    text, media = export_text(model, format, report, None, None, grid, frame, source=f"model {model_id}")
+    try:
+        text, media = export_text(model, format, report, None, None, grid, frame, source=f"model {model_id}")
+    except InputError:
+        raise
+    except ValueError as exc:  # e.g. the UR layout of a robot without six joints
+        raise Problem(422, str(exc), "Cannot export") from None
     name = f"{model.name}-{model_id[:8]}.{EXTENSION[format]}"
     return Response(text, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
