@@ -335,12 +335,12 @@ class MqttPublisher:
         watch = asyncio.create_task(self._watch(client))
         try:
             while True:
+                self._wake.clear()  # before looking, so an emit() from now on wakes the wait below
                 with self._lock:
                     item = self._outbox[0] if self._outbox else None
                 if item is None:
                     if self._stopping:
                         return
-                    self._wake.clear()
                     waiter = asyncio.create_task(self._wake.wait())
                     await asyncio.wait({waiter, watch}, return_when=asyncio.FIRST_COMPLETED)
                     waiter.cancel()

@@ -422,3 +422,29 @@ def test_tls_and_credentials(tls_broker):
     assert bad.connects == 0 and bad.pending == 3 and bad.last_error  # refused, nothing lost: still queued
     assert untrusted.connects == 0 and untrusted.last_error  # the server's certificate is not trusted
     assert f"{pre}/cell-u/status" not in seen
+
+
+def test_emit_from_worker_threads_keeps_order(machine_broker):
+    pre = prefix()
+
+    async def main():
+        pub = MqttPublisher(settings(machine_broker, pre), "cell-w")
+        col = Collector(machine_broker, f"{pre}/cell-w/jobs/+/events")
+        await col.start()
+        await pub.start()
+
+        def burst():
+            for k in range(200):
+                pub.emit("job-w", "point", {"point": k}, k + 1)
+
+        await asyncio.to_thread(burst)
+        assert await pub.wait_idle(10)
+        await asyncio.sleep(0.3)
+        await pub.stop()
+        await col.stop()
+        got = await retained(machine_broker, f"{pre}/#", 0.3)
+        await clear_retained(machine_broker, got)
+        return col
+
+    col = asyncio.run(main())
+    assert [m["event_id"] for _, m, _ in col.messages] == list(range(1, 201))
