@@ -3,7 +3,7 @@ pyserial socket://), against the emulator over TCP and over a pty, every injecte
 real-hardware test behind --tracker-url.
 
 Reference: Leica Geosystems, *GeoCOM Reference Manual*, TPS1200/TS30/TM30, version 1.50:
-- §2.3 ASCII protocol: request ``[<LF>]%R1Q,<RPC>[,<TrId>]:[<P0>][,<P1>,...]<Term>``, reply
+- chapter 2, "ASCII protocol" (pp. 7-8): request ``[<LF>]%R1Q,<RPC>[,<TrId>]:[<P0>][,<P1>,...]<Term>``, reply
   ``%R1P,<RC_COM>[,<TrId>]:<RC>[,<P0>,<P1>,...]<Term>``, terminator CR LF, the reply's TrId is
   the request's (0 if it had none); the manual's example reply to CSV_GetDateTime (5008) is
   ``%R1P,0,0:0,1996,'07','19','10','13','2f'``;
@@ -41,7 +41,7 @@ from sim.emulators import geocom as emu_mod
 
 FAST = TransportSettings(connect_attempts=2, backoff_initial_s=0.01)
 
-NULLPROC = b"\n%R1Q,0,1:\r\n"  # leading LF clears the instrument's buffer (§2.3)
+NULLPROC = b"\n%R1Q,0,1:\r\n"  # leading LF clears the instrument's buffer (chapter 2)
 DO_MEASURE = b"%R1Q,2008,2:1,1\r\n"  # TMC_DEF_DIST, TMC_AUTO_INC
 GET_COORD = b"%R1Q,2116,3:3000,1\r\n"  # WaitTime 3000 ms, TMC_AUTO_INC
 COORD = b"3.235880297852099,2.869479796171803,0.261194858393121"

@@ -4,7 +4,7 @@ over a serial line or TCP.
 Source: Leica Geosystems, *GeoCOM Reference Manual*, TPS1200/TS30/TM30 version 1.50 ("the
 manual"); the TPS1100 edition has the same ASCII protocol. What this module relies on:
 
-- §2.3 ASCII protocol. Request ``[<LF>]%R1Q,<RPC>[,<TrId>]:[<P0>][,<P1>,...]<Term>``; reply
+- Chapter 2, "ASCII protocol" (pp. 7-8). Request ``[<LF>]%R1Q,<RPC>[,<TrId>]:[<P0>][,<P1>,...]<Term>``; reply
   ``%R1P,<RC_COM>[,<TrId>]:<RC>[,<P0>,<P1>,...]<Term>``; the terminator is CR LF by default; a
   leading LF clears the instrument's receive buffer; the reply echoes the transaction ID (0 if
   the request had none); ``RC_COM`` is the communication return code and ``RC`` the RPC's.

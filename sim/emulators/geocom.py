@@ -4,7 +4,7 @@ over TCP and over a pseudo-terminal that stands in for the serial line.
 Written from the *GeoCOM Reference Manual* (TPS1200/TS30/TM30 v1.50), independently of
 ``drivers/trackers/geocom.py``:
 
-- requests ``[<LF>]%R1Q,<RPC>[,<TrId>]:<params><CR><LF>`` (§2.3); leading LFs and blank lines
+- requests ``[<LF>]%R1Q,<RPC>[,<TrId>]:<params><CR><LF>`` (chapter 2); leading LFs and blank lines
   are skipped; replies ``%R1P,0,<TrId>:<RC>[,<values>]<CR><LF>``, echoing the transaction ID
   (0 when the request had none);
 - ``COM_NullProc`` (0): RC 0;
