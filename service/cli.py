@@ -242,11 +242,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def openapi_document() -> dict:
-    """The app's OpenAPI document (built with default settings; no devices are touched)."""
+    """The app's OpenAPI document. It does not depend on settings, so it is built from the defaults
+    alone, whatever ``ARCPOSE_*`` variables say (a public bind, say); no devices are touched."""
     from service.api.app import create_app
     from service.settings import Settings
 
-    return create_app(Settings()).openapi()
+    return create_app(Settings.model_construct()).openapi()
 
 
 def cmd_openapi(args: argparse.Namespace) -> int:

@@ -8,12 +8,13 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
-from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.websockets import WebSocketClose
 
 from service.api import problems
 from service.api.deps import Context, Reader
@@ -28,7 +29,10 @@ VERSION = "0.1.0"
 
 
 class BodyLimit:
-    """Answer 413 to a request body larger than ``limit`` bytes, declared or streamed."""
+    """Answer 413 to a request body larger than ``limit`` bytes, declared or streamed (chunked).
+
+    The body is read here, before the app sees any of it, and handed on whole: a limit enforced
+    while the app reads would surface as the app's own parse error instead of a 413."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -41,21 +45,24 @@ class BodyLimit:
         if declared is not None and declared.isdigit() and int(declared) > self.limit:
             await self._reject(scope, receive, send)
             return
+        messages: list[Message] = []
         seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
+        while True:
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return msg
+            messages.append(msg)
+            if msg["type"] != "http.request":
+                break  # the client went away; let the app see it
+            seen += len(msg.get("body", b""))
+            if seen > self.limit:
+                await self._reject(scope, receive, send)
+                return
+            if not msg.get("more_body", False):
+                break
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._reject(scope, receive, send)
+        async def replay() -> Message:
+            return messages.pop(0) if messages else await receive()
+
+        await self.app(scope, replay, send)
 
     async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
         req = Request(scope, receive)
@@ -63,8 +70,41 @@ class BodyLimit:
         await resp(scope, receive, send)
 
 
-class _TooLarge(Exception):
-    pass
+def _host_of(header: str) -> str:
+    """The host of a ``Host`` header, without the port; IPv6 literals lose their brackets."""
+    if header.startswith("["):
+        return header[1 : header.find("]")] if "]" in header else header
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+class TrustedHost:
+    """Starlette's TrustedHost check (exact names, ``*.domain`` wildcards, ``*`` for any), answering
+    a foreign ``Host`` with a problem+json 400 like every other error."""
+
+    def __init__(self, app: ASGIApp, allowed_hosts: list[str]) -> None:
+        self.app, self.allowed = app, list(allowed_hosts)
+
+    def _ok(self, host: str) -> bool:
+        for pattern in self.allowed:
+            if pattern == "*" or host == pattern or (pattern.startswith("*.") and host.endswith(pattern[1:])):
+                return True
+        return False
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        host = _host_of(Headers(scope=scope).get("host", ""))
+        if self._ok(host):
+            await self.app(scope, receive, send)
+            return
+        if scope["type"] == "websocket":
+            await WebSocketClose(code=1008)(scope, receive, send)
+            return
+        resp = problems.problem_response(
+            Request(scope, receive), 400, f"Host {host!r} is not one this service answers to (trusted_hosts)"
+        )
+        await resp(scope, receive, send)
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -91,6 +131,7 @@ def create_app(settings: Settings) -> FastAPI:
         title="arcpose",
         version=VERSION,
         lifespan=lifespan,
+        dependencies=[Depends(problems.known_query)],
         description="Full-pose robot calibration with the circle-point method. Units: mm and degrees.",
     )
     problems.install(app)
@@ -131,7 +172,7 @@ def create_app(settings: Settings) -> FastAPI:
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
         )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+    app.add_middleware(TrustedHost, allowed_hosts=settings.trusted_hosts)
     return app
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer, SecurityScopes
 
 from service.api.security import authorize
 from service.devices import Cell
@@ -27,19 +28,29 @@ def get_context(request: Request) -> Context:
     return request.app.state.ctx
 
 
-def _reader(request: Request) -> str:
-    return authorize(request.app.state.ctx.settings, request, "read")
+# Declares the bearer scheme (and each route's scope) in the OpenAPI document; the token itself is
+# checked by ``authorize``, which also answers a missing or malformed header.
+bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="bearer",
+    description="An API token from the settings. Scopes: read (every GET and the offline routes), "
+    "operate (creating, pausing, resuming and cancelling jobs), admin (the audit log; implies all).",
+)
 
 
-def _operator(request: Request) -> str:
-    return authorize(request.app.state.ctx.settings, request, "operate")
-
-
-def _admin(request: Request) -> str:
-    return authorize(request.app.state.ctx.settings, request, "admin")
+def _caller(
+    request: Request,
+    security_scopes: SecurityScopes,
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)],
+) -> str:
+    settings = request.app.state.ctx.settings
+    who = "anonymous"
+    for scope in security_scopes.scopes or ["admin"]:  # every scope declared on the way; none: fail closed
+        who = authorize(settings, request, scope)
+    return who
 
 
 Ctx = Annotated[Context, Depends(get_context)]
-Reader = Annotated[str, Depends(_reader)]
-Operator = Annotated[str, Depends(_operator)]
-Admin = Annotated[str, Depends(_admin)]
+Reader = Annotated[str, Security(_caller, scopes=["read"])]
+Operator = Annotated[str, Security(_caller, scopes=["operate"])]
+Admin = Annotated[str, Security(_caller, scopes=["admin"])]

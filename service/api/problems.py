@@ -8,11 +8,38 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 
 from metrology.errors import InputError
 
 PROBLEM = "application/problem+json"
+MAX_OFFSET = 2**31 - 1  # pagination offsets past this are refused (databases take 64-bit integers at most)
+
+
+class ProblemDetails(BaseModel):
+    """RFC 9457 problem details; extra members (``where``, ``errors``) may follow."""
+
+    model_config = ConfigDict(extra="allow", title="Problem")
+    type: str = "about:blank"
+    title: str
+    status: int = Field(ge=400, le=599)
+    detail: str
+    instance: str | None = None
+
+
+# What each documented error status means, whatever the route.
+ERRORS: dict[int, str] = {
+    400: "The body cannot be read (not UTF-8 JSON)",
+    401: "No token, or an unknown one",
+    403: "The token lacks the route's scope",
+    404: "No such resource",
+    409: "Not possible in the resource's current state",
+    413: "The request body is over the size limit",
+    422: "Invalid request or input; ``where`` names the field",
+    503: "Not ready; the problem names what is down",
+}
 
 
 class Problem(Exception):
@@ -45,7 +72,78 @@ def problem_response(
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` of a route: problem+json for each error status given."""
+    return {code: {"description": ERRORS[code], "model": ProblemDetails} for code in codes}
+
+
+def _problem_content() -> dict[str, Any]:
+    return {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+
+
+def openapi(app: FastAPI) -> dict[str, Any]:
+    """The app's OpenAPI document, with every error as problem+json: the routes' own error
+    statuses, 401/403 wherever a token is needed, 413 wherever there is a body, and 422 as the
+    problem the app really answers (not FastAPI's default validation schema)."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    doc = FastAPI.openapi(app)  # the default document, kept on app.openapi_schema
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas.pop("HTTPValidationError", None)
+    schemas.pop("ValidationError", None)
+    schemas["Problem"] = ProblemDetails.model_json_schema(ref_template="#/components/schemas/{model}")
+    doc["components"]["schemas"] = dict(sorted(schemas.items()))
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            codes = {int(c) for c in op.get("responses", {}) if c.isdigit() and int(c) in ERRORS}
+            if op.get("security"):
+                codes |= {401, 403}
+            if "requestBody" in op:
+                codes |= {400, 413, 422}
+            if op.get("parameters") or "requestBody" in op:
+                codes.add(422)
+            for code in codes:
+                op["responses"][str(code)] = {"description": ERRORS[code], "content": _problem_content()}
+            op["responses"] = dict(sorted(op["responses"].items()))
+    return doc
+
+
+def _templates(app: FastAPI) -> list[tuple[Any, str, dict[str, Any]]]:
+    """(regex, template, path item) of every path in the app's OpenAPI document."""
+    cached = getattr(app.state, "_path_templates", None)
+    if cached is None:
+        cached = [(compile_path(path)[0], path, item) for path, item in app.openapi().get("paths", {}).items()]
+        app.state._path_templates = cached
+    return cached
+
+
+def allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """The methods the document gives ``path`` (HEAD with GET, as the router answers it)."""
+    methods = {m.upper() for regex, _, item in _templates(app) if regex.match(path) for m in item}
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
+
+
+async def known_query(request: Request) -> None:
+    """An app-wide dependency: a query parameter the route does not take is a 422, not silently
+    ignored (``GET /v1/jobs?stat=running`` would otherwise list every job)."""
+    route = request.scope.get("route")
+    template = getattr(route, "path", None)
+    item = (request.app.openapi().get("paths") or {}).get(template) if template else None
+    op = (item or {}).get(request.method.lower())
+    if op is None:
+        return
+    known = {p["name"] for p in op.get("parameters", []) if p.get("in") == "query"}
+    unknown = sorted({k for k in request.query_params.keys() if k not in known})
+    if unknown:
+        takes = ", ".join(sorted(known)) or "none"
+        raise Problem(422, f"unknown query parameter {unknown[0]!r} (this route takes: {takes})", "Invalid request")
+
+
 def install(app: FastAPI) -> None:
+    app.openapi = lambda: openapi(app)  # type: ignore[method-assign]
+
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
         return problem_response(request, exc.status, exc.detail, exc.title, exc.headers, **exc.extra)
@@ -63,7 +161,15 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return problem_response(request, exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        status, detail = exc.status_code, str(exc.detail)
+        allowed = allowed_methods(request.app, request.url.path) if status in (404, 405) else []
+        if status == 404 and allowed and request.method not in allowed:
+            # An API path with another method: the dashboard's mount at / answered 404 for it.
+            status, detail = 405, "Method Not Allowed"
+        if status == 405 and allowed:  # every method of the resource, not only those of one route
+            headers["Allow"] = ", ".join(allowed)
+        return problem_response(request, status, detail, headers=headers or None)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

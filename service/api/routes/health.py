@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, Request
 
 from drivers.interfaces import RobotState, TrackerState
 from metrology.robot import builtin_models, model_to_dict
 from service.api.deps import Ctx, Reader
-from service.api.problems import Problem
+from service.api.problems import Problem, problem_response, responses
 from service.api.schemas import CellOut, DeviceOut, Health, Ready, RobotList, RobotSummary
 
 router = APIRouter(prefix="/v1", tags=["cell"])
@@ -20,9 +19,10 @@ def health() -> Health:
     return Health()
 
 
-@router.get("/ready", response_model=Ready, responses={503: {"model": Ready}})
-def ready(ctx: Ctx, _: Reader):
-    """Readiness: the database answers and both devices are connected and not faulted."""
+@router.get("/ready", response_model=Ready, responses=responses(503))
+def ready(request: Request, ctx: Ctx, _: Reader):
+    """Readiness: the database answers and both devices are connected and not faulted. When not
+    ready, a 503 problem that names what is down and carries the same fields."""
     try:
         db = ctx.store.ping()
     except Exception:  # noqa: BLE001 - not ready is the answer
@@ -36,7 +36,12 @@ def ready(ctx: Ctx, _: Reader):
         robot=DeviceOut(**d["robot"]),
         tracker=DeviceOut(**d["tracker"]),
     )
-    return JSONResponse(body.model_dump(), status_code=200 if body.ready else 503)
+    if body.ready:
+        return body
+    down = [name for name, ok in (("database", db), ("robot", robot_ok), ("tracker", tracker_ok)) if not ok]
+    states = {"robot": d["robot"]["state"], "tracker": d["tracker"]["state"], "database": "unreachable"}
+    detail = "not ready: " + ", ".join(f"{n} is {states[n]}" for n in down)
+    return problem_response(request, 503, detail, **body.model_dump())
 
 
 @router.get("/cell", response_model=CellOut)
@@ -71,7 +76,7 @@ def robots(ctx: Ctx, _: Reader) -> RobotList:
     )
 
 
-@router.get("/robots/{name}", response_model=dict)
+@router.get("/robots/{name}", response_model=dict, responses=responses(404))
 def robot(name: str, ctx: Ctx, _: Reader) -> dict:
     """One robot model as an ``arcpose.robot/1`` document."""
     models = _robots(ctx)

@@ -5,17 +5,18 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 
 from metrology import planning
+from metrology.errors import InputError
 from metrology.robot import check_joints, model_to_dict
 from service.api.deps import Admin, Ctx, Operator, Reader
-from service.api.problems import Problem
+from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.schemas import (
     AuditEntry,
     AuditPage,
@@ -36,18 +37,27 @@ from service.store import IdempotencyConflict
 router = APIRouter(prefix="/v1", tags=["jobs"])
 
 
+def _planned_total(plan: dict[str, Any]) -> int:
+    """Sweeps a plan will measure, before the runner has resolved it (calibration and validation)."""
+    auto = plan.get("auto") or {}
+    cal, val = plan.get("configurations_deg"), plan.get("validation_deg")
+    n = len(cal) if cal is not None else int(auto.get("count") or 0)
+    return n + (len(val) if val is not None else int(auto.get("validation_count") or 0))
+
+
 def job_out(job: dict[str, Any]) -> JobOut:
     p = job.get("progress") or {}
-    total = int(p.get("total") or len(job["plan"].get("configurations_deg") or []) or 0)
+    total = int(p.get("total") or _planned_total(job["plan"]))
     point = None
     if p.get("point") is not None:
         point = {"index": int(p["point"]), "total": int(p.get("points_per_sweep") or 0)}
     eta = p.get("eta_s")
+    over = job["state"] in {s.value for s in TERMINAL}
     progress = Progress(
         configuration={"index": int(p.get("done") or 0), "total": total},
         point=point,
         sweep=p.get("sweep"),
-        eta_s=eta if eta is not None and math.isfinite(eta) else None,
+        eta_s=eta if eta is not None and math.isfinite(eta) and not over else None,
     )
     return JobOut(progress=progress, **{k: job[k] for k in JobOut.model_fields if k != "progress"})
 
@@ -59,27 +69,84 @@ def _job(ctx: Ctx, job_id: str) -> dict[str, Any]:
     return job
 
 
+def _non_finite(value: Any, where: str) -> str | None:
+    """The first place in a parsed JSON document that holds NaN or an infinity, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else where
+    if isinstance(value, dict):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    for sub, v in items:
+        found = _non_finite(v, sub)
+        if found is not None:
+            return found
+    return None
+
+
+async def _finite_body(request: Request) -> None:
+    """NaN and infinities anywhere in the body (extra fields included, which are kept with the
+    job) are refused with 422 before anything is queued."""
+    try:
+        doc = json.loads(await request.body())
+    except ValueError:
+        return  # not JSON: the body's own validation answers
+    where = _non_finite(doc, "")
+    if where is not None:
+        raise InputError(where, "must be a finite number (NaN and infinity are not allowed)")
+
+
+Finite = Annotated[None, Depends(_finite_body)]
+
+
 def _check_targets(ctx: Ctx, req: JobRequest) -> None:
-    """Explicit targets against the cell's joint limits (never the request's), sweep included."""
+    """Explicit targets against the cell's joint limits (never the request's), each sweep included:
+    the error names the configuration row whose own angles or sweep leave the limits."""
     model = ctx.cell.model
+    n = model.n_joints
     spec = req.sweep.spec()
     for name, conf in (("configurations", req.configurations), ("validation", req.validation)):
         if conf is None or conf.joints_deg is None:
             continue
+        field = f"{name}.joints_deg"
+        for i, row in enumerate(conf.joints_deg):
+            if len(row) != n:
+                raise InputError(f"{field}[{i}]", f"needs {n} joint angles (the cell's {model.name}), got {len(row)}")
         q = np.radians(np.array(conf.joints_deg, dtype=float))
-        if q.ndim != 2 or q.shape[1] != model.n_joints:
-            raise Problem(422, f"{name}.joints_deg: each row needs {model.n_joints} joint angles")
-        check_joints(model, planning.sweep_joints(q, spec).reshape(-1, model.n_joints), f"{name}.joints_deg")
+        check_joints(model, q, field)
+        for i, sweep in enumerate(planning.sweep_joints(q, spec)):
+            try:
+                check_joints(model, sweep, "sweep")
+            except InputError as exc:
+                point = exc.where.removeprefix("sweep[").split("]")[0]
+                raise InputError(
+                    f"{field}[{i}]",
+                    f"its sweep ({spec.points} x {req.sweep.step_deg:g} deg) reaches point {point} where {exc.message}",
+                ) from None
 
 
-@router.post("/jobs", response_model=JobOut, status_code=202, responses={409: {}, 422: {}})
-def create_job(
+# The engine, the runner's wake-up and the SSE notifier are asyncio objects of the event loop:
+# they are touched only from the loop (async routes), never from the threadpool that runs sync
+# routes (an asyncio.Event set from another thread may never wake its waiter). Blocking store
+# work goes to the threadpool.
+@router.post("/jobs", response_model=JobOut, status_code=202, responses=responses(409))
+async def create_job(
     req: JobRequest,
     ctx: Ctx,
     who: Operator,
+    _finite: Finite,
     idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
 ) -> JobOut:
     """Queue a measuring job on this cell. The same Idempotency-Key and body give the same job."""
+    job, created = await run_in_threadpool(_create_job, ctx, req, who, idempotency_key)
+    if created:
+        ctx.runner.wake()
+    return job_out(job)
+
+
+def _create_job(ctx: Ctx, req: JobRequest, who: str, idempotency_key: str | None) -> tuple[dict[str, Any], bool]:
     if req.robot != ctx.cell.model.name:
         raise Problem(409, f"this cell's robot is {ctx.cell.model.name!r}, not {req.robot!r}")
     _check_targets(ctx, req)
@@ -92,8 +159,7 @@ def create_job(
         raise Problem(422, str(exc), "Idempotency key reused") from None
     if created:
         ctx.store.audit(who, "create", job["id"], {"idempotency_key": idempotency_key})
-        ctx.runner.wake()
-    return job_out(job)
+    return job, created
 
 
 @router.get("/jobs", response_model=JobPage)
@@ -102,29 +168,32 @@ def list_jobs(
     _: Reader,
     state: JobState | None = Query(None),
     limit: int = Query(50, ge=1, le=500),
-    offset: int = Query(0, ge=0),
+    offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> JobPage:
     """Jobs, newest first, optionally of one state."""
     items, total = ctx.store.list_jobs(state=state.value if state else None, limit=limit, offset=offset)
     return JobPage(items=[job_out(j) for j in items], total=total, limit=limit, offset=offset)
 
 
-@router.get("/jobs/{job_id}", response_model=JobOut)
+@router.get("/jobs/{job_id}", response_model=JobOut, responses=responses(404))
 def get_job(job_id: str, ctx: Ctx, _: Reader) -> JobOut:
     """State, progress (configuration and point out of their totals, ETA) and timestamps."""
     return job_out(_job(ctx, job_id))
 
 
-def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
-    job = _job(ctx, job_id)
+async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
+    job = await run_in_threadpool(_job, ctx, job_id)
     engine = ctx.runner.engine_for(job_id)
     ok = False
-    if engine is not None:
+    if engine is not None:  # on the event loop, where the engine runs
         ok = {"pause": engine.pause, "resume": engine.resume, "cancel": engine.cancel}[action]()
     elif action == "cancel" and job["state"] == "queued":
-        ok = ctx.store.set_state(job_id, "cancelled", reason=f"cancelled by {who}", only_from=["queued"]) is not None
+        changed = await run_in_threadpool(
+            ctx.store.set_state, job_id, "cancelled", reason=f"cancelled by {who}", only_from=["queued"]
+        )
+        ok = changed is not None
     elif action == "resume" and job["state"] == "interrupted":
-        ok = ctx.store.requeue_interrupted(job_id)
+        ok = await run_in_threadpool(ctx.store.requeue_interrupted, job_id)
         ctx.runner.wake()
     if not ok:
         where = (
@@ -133,32 +202,36 @@ def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
             else " (it runs on another instance)"
         )
         raise Problem(409, f"cannot {action} a job that is {job['state']}{where}")
-    ctx.store.audit(who, action, job_id, {"from_state": job["state"]})
+    await run_in_threadpool(ctx.store.audit, who, action, job_id, {"from_state": job["state"]})
     ctx.runner.notifier.notify(job_id)
-    return job_out(_job(ctx, job_id))
+    return job_out(await run_in_threadpool(_job, ctx, job_id))
 
 
-@router.post("/jobs/{job_id}/pause", response_model=JobOut, responses={409: {}})
-def pause(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
+@router.post("/jobs/{job_id}/pause", response_model=JobOut, responses=responses(404, 409))
+async def pause(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
     """Pause at the next step boundary (the robot is stopped there)."""
-    return _control(ctx, job_id, who, "pause")
+    return await _control(ctx, job_id, who, "pause")
 
 
-@router.post("/jobs/{job_id}/resume", response_model=JobOut, responses={409: {}})
-def resume(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
+@router.post("/jobs/{job_id}/resume", response_model=JobOut, responses=responses(404, 409))
+async def resume(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
     """Resume a paused job, or requeue an interrupted one from its first unfinished configuration."""
-    return _control(ctx, job_id, who, "resume")
+    return await _control(ctx, job_id, who, "resume")
 
 
-@router.post("/jobs/{job_id}/cancel", response_model=JobOut, responses={409: {}})
-def cancel(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
+@router.post("/jobs/{job_id}/cancel", response_model=JobOut, responses=responses(404, 409))
+async def cancel(job_id: str, ctx: Ctx, who: Operator) -> JobOut:
     """Stop the robot and end the job."""
-    return _control(ctx, job_id, who, "cancel")
+    return await _control(ctx, job_id, who, "cancel")
 
 
-@router.get("/jobs/{job_id}/points", response_model=PointPage)
+@router.get("/jobs/{job_id}/points", response_model=PointPage, responses=responses(404))
 def points(
-    job_id: str, ctx: Ctx, _: Reader, limit: int = Query(500, ge=1, le=5000), offset: int = Query(0, ge=0)
+    job_id: str,
+    ctx: Ctx,
+    _: Reader,
+    limit: int = Query(500, ge=1, le=5000),
+    offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> PointPage:
     """Raw points as measured (every pass, including rejected ones), oldest first."""
     _job(ctx, job_id)
@@ -166,14 +239,14 @@ def points(
     return PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset)
 
 
-@router.get("/jobs/{job_id}/poses", response_model=PoseList)
+@router.get("/jobs/{job_id}/poses", response_model=PoseList, responses=responses(404))
 def poses(job_id: str, ctx: Ctx, _: Reader) -> PoseList:
     """Fitted {E} poses with their quality figures."""
     _job(ctx, job_id)
     return PoseList(items=[PoseOut(**p) for p in ctx.store.poses(job_id)])
 
 
-@router.get("/jobs/{job_id}/result", response_model=ResultOut, responses={404: {}})
+@router.get("/jobs/{job_id}/result", response_model=ResultOut, responses=responses(404))
 def result(job_id: str, ctx: Ctx, _: Reader) -> ResultOut:
     """The calibrated model and the ``arcpose.report/1`` document."""
     _job(ctx, job_id)
@@ -187,7 +260,7 @@ def _report_dir(ctx: Ctx, job_id: str) -> Path:
     return (Path(ctx.settings.data_dir) / "jobs" / job_id).resolve()
 
 
-@router.get("/jobs/{job_id}/report", response_model=ReportIndex)
+@router.get("/jobs/{job_id}/report", response_model=ReportIndex, responses=responses(404))
 def report(job_id: str, ctx: Ctx, _: Reader) -> ReportIndex:
     """The files of the job's report folder: report.json, the calibrated model, plots."""
     _job(ctx, job_id)
@@ -201,7 +274,7 @@ def report(job_id: str, ctx: Ctx, _: Reader) -> ReportIndex:
 @router.get(
     "/jobs/{job_id}/report/{path:path}",
     response_class=FileResponse,
-    responses={200: {"content": {"image/png": {}, "application/json": {}}}},
+    responses={200: {"content": {"image/png": {}, "application/json": {}}}, **responses(404)},
 )
 def report_file(job_id: str, path: str, ctx: Ctx, _: Reader) -> FileResponse:
     """One file of the report folder (e.g. ``report.json``, ``plots/position_abs_validation.png``)."""
@@ -218,7 +291,9 @@ def _sse(event: dict[str, Any]) -> str:
 
 
 @router.get(
-    "/jobs/{job_id}/events", response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}}
+    "/jobs/{job_id}/events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}, **responses(404)},
 )
 async def events(
     job_id: str,
@@ -264,6 +339,8 @@ async def events(
 
 
 @router.get("/audit", response_model=AuditPage)
-def audit(ctx: Ctx, _: Admin, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0)) -> AuditPage:
+def audit(
+    ctx: Ctx, _: Admin, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=MAX_OFFSET)
+) -> AuditPage:
     """The append-only audit log of motion jobs: who created, paused, resumed or cancelled what."""
     return AuditPage(items=[AuditEntry(**a) for a in ctx.store.audit_log(limit, offset)])

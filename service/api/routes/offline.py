@@ -12,7 +12,7 @@ from metrology.errors import InputError
 from metrology.robot import RobotModel, builtin_model, check_joints, model_from_dict
 from service import formats
 from service.api.deps import Ctx, Reader
-from service.api.problems import Problem
+from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.schemas import CalibrationOut, ModelOut, ModelPage, PosesDoc
 
 router = APIRouter(prefix="/v1", tags=["offline"])
@@ -25,7 +25,10 @@ def _robot(value: Any) -> RobotModel:
         except KeyError as exc:
             raise InputError("robot", str(exc).strip('"')) from None
     if isinstance(value, dict):
-        return model_from_dict(value)
+        try:
+            return model_from_dict(value)
+        except InputError as exc:  # name the field as it sits in the request body
+            raise InputError(f"robot.{exc.where}" if exc.where else "robot", exc.message) from None
     raise InputError("robot", "must be a built-in name or an arcpose.robot/1 document")
 
 
@@ -69,7 +72,9 @@ async def calibrations(
 
 
 @router.get("/models", response_model=ModelPage)
-def models(ctx: Ctx, _: Reader, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)) -> ModelPage:
+def models(
+    ctx: Ctx, _: Reader, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0, le=MAX_OFFSET)
+) -> ModelPage:
     """Stored (calibrated) models, newest first."""
     items, total = ctx.store.list_models(limit, offset)
     return ModelPage(items=[ModelOut(**m) for m in items], total=total, limit=limit, offset=offset)
@@ -82,12 +87,12 @@ def _model(ctx: Ctx, model_id: str) -> dict:
     return m
 
 
-@router.get("/models/{model_id}", response_model=ModelOut)
+@router.get("/models/{model_id}", response_model=ModelOut, responses=responses(404))
 def model(model_id: str, ctx: Ctx, _: Reader) -> ModelOut:
     return ModelOut(**_model(ctx, model_id))
 
 
-@router.post("/models/{model_id}/predict", response_model=PosesDoc)
+@router.post("/models/{model_id}/predict", response_model=PosesDoc, responses=responses(404))
 def predict(
     model_id: str, ctx: Ctx, _: Reader, doc: dict[str, Any] = Body(..., description="arcpose.joints/1")
 ) -> dict:
