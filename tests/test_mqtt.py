@@ -152,11 +152,20 @@ class Collector:
                 ) as c:
                     await c.subscribe(self.filter, qos=1)
                     self.subscribed.set()
-                    async for m in c.messages:
-                        if m.payload:
-                            self.messages.append((str(m.topic), json.loads(m.payload), bool(m.retain)))
+                    try:
+                        async for m in c.messages:
+                            self._keep(m)
+                    except asyncio.CancelledError:
+                        # paho acknowledged these on receipt: keep them, as a real consumer would
+                        while not c._queue.empty():  # noqa: SLF001 - test helper
+                            self._keep(c._queue.get_nowait())  # noqa: SLF001
+                        raise
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.05)
+
+    def _keep(self, m) -> None:
+        if m.payload:
+            self.messages.append((str(m.topic), json.loads(m.payload), bool(m.retain)))
 
     async def start(self) -> None:
         self.subscribed.clear()
