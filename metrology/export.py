@@ -405,14 +405,17 @@ def joint_corrections(
     joints: Array,
     frame: str = "fitted",
     max_iter: int = 30,
+    fit_joints: Array | None = None,
 ) -> JointCorrection:
     """For each nominal configuration (N, n) rad: the joints that make the calibrated robot reach
     the pose the nominal model predicts there.
 
     Both models are taken in their own base frames (the calibrated base in {S} is dropped).
     ``frame="fitted"`` (default) first moves the nominal base frame by the best rigid fit to the
-    calibrated robot over ``joints``, so the offsets correct only what re-teaching the base or a
-    work-object frame cannot; ``"base"`` takes the two base frames as the same.
+    calibrated robot over the workspace (``fit_joints``; default a seeded sample of 300
+    configurations within the limits, so that a handful of user points is not fitted away), so the
+    offsets correct only what re-teaching the base or a work-object frame cannot; ``"base"`` takes
+    the two base frames as the same.
     """
     q = np.atleast_2d(np.asarray(joints, dtype=float))
     if q.shape[1] != calibrated.n_joints or nominal.n_joints != calibrated.n_joints:
@@ -422,7 +425,11 @@ def joint_corrections(
     t_nom = forward(nom0, q)
     t_cal = forward(cal0, q)
     if frame == "fitted":
-        f = kabsch(_features(t_nom), _features(t_cal))
+        if fit_joints is None:
+            lim = np.clip(nominal.limits, -math.radians(170), math.radians(170))
+            fit_joints = np.random.default_rng(0).uniform(lim[:, 0], lim[:, 1], (300, nominal.n_joints))
+        fq = np.atleast_2d(np.asarray(fit_joints, dtype=float))
+        f = kabsch(_features(forward(nom0, fq)), _features(forward(cal0, fq)))
     elif frame == "base":
         f = np.eye(4)
     else:

@@ -152,6 +152,7 @@ def test_export_command_every_format(calibrated, tmp_path):
     )
     jc = json.loads((tmp_path / "jc.json").read_text())
     assert jc["summary"]["n"] == 2 and jc["summary"]["converged"] == 2
+    assert min(r["error_before_mm"] for r in jc["rows"]) > 0.01  # two points are not fitted away
     assert (
         export_cli.main(["export", model, "--to", "accuracy-map", "--report", report, "-o", str(tmp_path / "map.json")])
         == 0
