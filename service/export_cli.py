@@ -123,10 +123,10 @@ def report_tables(report: dict[str, Any] | None, model: RobotModel) -> tuple[np.
     nominal = model.vector().copy()
     sigma: dict[str, float] = {}
     for i, p in enumerate(report.get("parameters") or []):
-        if not isinstance(p, dict) or p.get("name") not in names:
-            raise InputError(
-                f"parameters[{i}].name", f"unknown parameter {p.get('name') if isinstance(p, dict) else p!r}"
-            )
+        if not isinstance(p, dict) or not isinstance(p.get("name"), str):
+            raise InputError(f"parameters[{i}]", "must be an object with a name")
+        if p["name"] not in names:
+            continue  # not a DH parameter (e.g. a compliance term): not part of this table
         k = names.index(p["name"])
         conv = math.radians if ang[k] else float
         if p.get("nominal") is not None:
