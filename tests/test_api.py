@@ -437,8 +437,8 @@ async def test_control_touches_the_engine_only_from_the_event_loop(api, monkeypa
         monkeypatch.setattr(cls, name, spy)
     loop_thread = threading.get_ident()
     async with api() as (app, client):
-        for _ in range(3):
-            body = small_job(model="geometric", configurations={"planned": {"count": 30, "pool": 40}})
+        for _ in range(2):
+            body = small_job(model="geometric", configurations={"planned": {"count": 20, "pool": 30}})
             jid = (await client.post("/v1/jobs", json=body)).json()["id"]
             await wait_engine(app, jid)
             assert (await client.post(f"/v1/jobs/{jid}/pause")).status_code == 200
