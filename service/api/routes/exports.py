@@ -24,7 +24,7 @@ from metrology.robot import RobotModel, check_joints, model_from_dict
 from metrology.uncertainty import ParameterCovariance, accuracy_map
 from service import formats
 from service.api.deps import Ctx, Reader
-from service.api.problems import Problem
+from service.api.problems import Problem, responses
 from service.export_cli import (
     export_text,
     model_digest,
@@ -125,8 +125,7 @@ def _covariance(m: dict[str, Any], model: RobotModel, report: dict[str, Any] | N
             "content": {"application/xml": {}, "application/yaml": {}, "text/csv": {}, "application/json": {}},
             "description": "the model in the requested format",
         },
-        404: {},
-        409: {},
+        **responses(404, 409, 422),
     },
 )
 def export_model(
@@ -153,7 +152,7 @@ def export_model(
     return Response(text, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
-@router.post("/models/{model_id}/uncertainty", response_model=PredictedPoses, responses={404: {}, 409: {}})
+@router.post("/models/{model_id}/uncertainty", response_model=PredictedPoses, responses=responses(404, 409, 422))
 async def predict_uncertainty(
     model_id: str,
     ctx: Ctx,
@@ -170,13 +169,13 @@ async def predict_uncertainty(
     return await run_in_threadpool(predicted_poses_with_uncertainty, model, cov, q, level)
 
 
-@router.get("/models/{model_id}/accuracy-map", response_model=AccuracyMap, responses={404: {}, 409: {}})
+@router.get("/models/{model_id}/accuracy-map", response_model=AccuracyMap, responses=responses(404, 409))
 async def model_accuracy_map(
     model_id: str,
     ctx: Ctx,
     _: Reader,
     count: int = Query(500, ge=10, le=5000),
-    seed: int = Query(0, ge=0),
+    seed: int = Query(0, ge=0, le=2**31 - 1),
     level: float = Query(0.95, gt=0.5, lt=1.0),
 ) -> dict:
     """Predicted accuracy over a seeded workspace sample (``arcpose.accuracy_map/1``)."""
@@ -216,7 +215,7 @@ def _recompute(ctx: Ctx, model_id: str) -> RecomputeOut:
     )
 
 
-@router.post("/models/{model_id}/recompute", response_model=RecomputeOut, responses={404: {}, 409: {}})
+@router.post("/models/{model_id}/recompute", response_model=RecomputeOut, responses=responses(404, 409))
 async def recompute_model(model_id: str, ctx: Ctx, _: Reader) -> RecomputeOut:
     """Recompute a job's calibration from its stored raw points and plan, and compare the result
     with the stored model."""
