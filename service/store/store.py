@@ -16,7 +16,7 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import create_engine, event, func, select, text, update
+from sqlalchemy import DateTime, bindparam, create_engine, event, func, select, text, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.store.models import ACTIVE_STATES, Audit, Event, Job, Model, Point, Pose, Result
 
 MIGRATIONS = Path(__file__).parent / "migrations"
+MIGRATION_LOCK = 0x61726370_6F736501  # pg_advisory_xact_lock key of Store.migrate ("arcpose" + 1)
 TERMINAL_STATES = ("cancelled", "failed", "succeeded", "interrupted")
 
 
@@ -92,6 +93,12 @@ class Store:
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS))
         with self.engine.begin() as conn:
+            # Instances sharing a database may start together: one migrates, the others wait for
+            # it (then find the schema at head) instead of failing on tables it just created.
+            if self.dialect == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
+            elif self.dialect == "sqlite":
+                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock now; DDL in one transaction
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, "head")
 
@@ -183,11 +190,14 @@ class Store:
         """Atomically move the cell's oldest queued job to running; None if there is none, or if
         the cell already has an active job (the database's partial unique index decides)."""
         lock = " FOR UPDATE SKIP LOCKED" if self.dialect == "postgresql" else ""
+        # A job resumed after an interruption keeps its first start time, and loses the error and
+        # end time that the interruption gave it. :t is typed, so SQLite stores it like the ORM.
         sql = text(
-            "UPDATE jobs SET state = 'running', started_at = :t, updated_at = :t WHERE id = ("
+            "UPDATE jobs SET state = 'running', started_at = COALESCE(started_at, :t), updated_at = :t, "
+            "finished_at = NULL, error = NULL WHERE id = ("
             "SELECT id FROM jobs WHERE cell = :cell AND state = 'queued' ORDER BY created_at, id LIMIT 1"
             f"{lock}) RETURNING id"
-        )
+        ).bindparams(bindparam("t", type_=DateTime(timezone=True)))
         t = now()
         try:
             with self.session() as s, s.begin():
@@ -335,6 +345,14 @@ class Store:
                     }
                 )
             return out
+
+    def last_passes(self, job_id: str) -> dict[str, int]:
+        """The highest pass number stored for each sweep of the job (a resumed run counts on)."""
+        with self.session() as s:
+            rows = s.execute(
+                select(Point.sweep, func.max(Point.pass_)).where(Point.job_id == job_id).group_by(Point.sweep)
+            ).all()
+            return {sweep: int(p) for sweep, p in rows}
 
     def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[dict[str, Any]]:
         with self.session() as s:
