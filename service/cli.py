@@ -20,14 +20,11 @@ from metrology.calibration import DEFAULT_MODE, calibrate, compliance_terms, fit
 from metrology.errors import InputError
 from metrology.robot import check_joints
 from service import formats, tables
+from service.export_cli import UsageError
 from service.formats import FileInputError, load
 
 EXIT_INPUT = 2
 EXAMPLES = Path(__file__).parent / "examples"
-
-
-class UsageError(Exception):
-    """A command-line problem that is not a file's fault."""
 
 
 def _sweeps(path: str) -> tuple[str | None, list]:
@@ -131,10 +128,24 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    from service import export_cli
+
     model = formats.robot_from_arg(args.model)
     q = load(args.joints, formats.joints_from_dict)
     _in_file(args.joints, check_joints, model, q, "joints_deg")
-    _emit(formats.predicted_poses_to_dict(model, q), args.output)
+    if not args.uncertainty:
+        _emit(formats.predicted_poses_to_dict(model, q), args.output)
+        return 0
+    if not args.report:
+        raise UsageError("--uncertainty needs --report REPORT.json (the calibration's parameter covariance)")
+    report = formats.read_json(args.report)
+    try:
+        cov = export_cli.report_covariance(report, model.n_joints)
+    except InputError as exc:
+        raise FileInputError(args.report, exc.where, exc.message) from None
+    if cov is None:
+        raise FileInputError(args.report, "covariance", "missing field: the report carries no parameter covariance")
+    _emit(export_cli.predicted_poses_with_uncertainty(model, cov, q, level=args.level), args.output)
     return 0
 
 
@@ -316,6 +327,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("model", help="built-in robot name or arcpose.robot/1 file")
     r.add_argument("joints", help="joints file (arcpose.joints/1)")
     r.add_argument("-o", "--output", help="poses file to write (default: standard output)")
+    r.add_argument(
+        "--uncertainty", action="store_true", help="add each pose's predicted 1-sigma and bound (needs --report)"
+    )
+    r.add_argument("--report", help="the calibration's report (arcpose.report/1), for its parameter covariance")
+    r.add_argument("--level", type=float, default=0.95, help="confidence of the bound (default 0.95)")
     r.set_defaults(func=cmd_predict)
 
     d = sub.add_parser("demo", help="run a whole calibration on a simulated cell (the main job)")
@@ -367,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     from service import cli_robot
 
     cli_robot.register(sub)  # arcpose robot joints|move
+    from service import export_cli
+
+    export_cli.register(sub)  # arcpose export, arcpose check
     return p
 
 

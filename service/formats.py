@@ -30,6 +30,7 @@ from metrology.robot import (
     parameter_names,
 )
 from metrology.sweep import Sweep
+from metrology.uncertainty import ParameterCovariance
 
 SWEEPS = "arcpose.sweeps/1"
 POSES = "arcpose.poses/1"
@@ -243,6 +244,7 @@ def report_dict(cal: Calibration) -> dict[str, Any]:
         "parameters": params,
         "dropped": [{"name": d.name, "reason": d.reason} for d in res.dropped],
         "condition_number": res.condition_number,
+        "covariance": ParameterCovariance.from_identification(res).to_dict(res.nominal.n_joints),
     }
 
 

@@ -229,6 +229,7 @@ class CellRunner:
         job_id = job["id"]
         resolved = await asyncio.to_thread(self._resolve, job)
         completed = _sweeps_from_store(await asyncio.to_thread(self.store.completed_sweeps, job_id))
+        passes = await asyncio.to_thread(self.store.last_passes, job_id)
         sink = StoreSink(self.store, job_id, self.notifier, self.metrics)
 
         async def save(cal: Calibration) -> None:
@@ -243,6 +244,7 @@ class CellRunner:
             device_timeout_s=self.device_timeout_s,
             completed=completed,
             on_calibrated=save,
+            passes=passes,
         )
         engine.state = JobState.RUNNING  # claimed as running in the store
         sink.engine = engine

@@ -19,6 +19,8 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from service.mqtt import MqttSettings
+
 Scope = Literal["read", "operate", "admin"]
 
 
@@ -71,6 +73,7 @@ class Settings(BaseSettings):
     cors_origins: list[str] = Field(default_factory=list)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     device_timeout_s: float = Field(5.0, gt=0)
+    mqtt: MqttSettings | None = None  # [mqtt]: publish job events for cell scheduling
 
     @classmethod
     def settings_customise_sources(

@@ -109,6 +109,7 @@ class Engine:
         also_stop: Sequence[Stoppable] = (),
         completed: Mapping[str, Sweep] | None = None,
         on_calibrated: Callable[[Calibration], Awaitable[None]] | None = None,
+        passes: Mapping[str, int] | None = None,
     ) -> None:
         self.robot, self.tracker, self.resolved = robot, tracker, resolved
         self.plan = resolved.plan
@@ -120,7 +121,9 @@ class Engine:
         self.stoppables: tuple[Stoppable, ...] = (robot, *also_stop)
         self.on_calibrated = on_calibrated  # stores the result before the run reports success
         self.completed = dict(completed or {})  # sweeps measured by an earlier, interrupted run
-        self._passes: dict[str, int] = {}
+        # The last pass of each sweep that an earlier run started: this run's passes count on from
+        # there, so (sweep, pass) always names one measurement of a sweep, across restarts.
+        self._passes: dict[str, int] = dict(passes or {})
         self._t0: float | None = None
         self._measured_here = 0
         self.state = JobState.QUEUED
