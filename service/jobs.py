@@ -11,6 +11,9 @@ import asyncio
 import hashlib
 import json
 import logging
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -109,27 +112,76 @@ def tasks_from_json(rows: list[dict[str, Any]]) -> list[SweepTask]:
     return [SweepTask(r["set"], r["id"], np.array(r["targets_deg"], dtype=float)) for r in rows]
 
 
+def _on_loop(loop: asyncio.AbstractEventLoop | None, fn: Callable[[], None]) -> None:
+    """Run ``fn`` now if this thread runs ``loop`` (or no loop is known), else hand it to the loop:
+    asyncio objects are not thread-safe, and setting one from another thread does not wake the
+    loop (sync routes run in worker threads)."""
+    try:
+        running = asyncio.get_running_loop()
+    except RuntimeError:
+        running = None
+    if loop is None or running is loop or loop.is_closed():
+        fn()
+    else:
+        loop.call_soon_threadsafe(fn)
+
+
 class Notifier:
-    """Wakes SSE readers of a job after its events are committed."""
+    """Wakes SSE readers of a job after its events are committed.
+
+    Level-triggered per reader: a notification that comes while a reader is not waiting (it is
+    reading the store) is not lost; that reader's next ``wait`` returns at once. A reader is the
+    task that calls ``wait``, or whoever passes ``since=version(job_id)`` taken before reading.
+    Safe to call ``notify`` from any thread.
+    """
+
+    MAX_JOBS = 4096  # versions kept for the most recently notified jobs (no growth with the job count)
 
     def __init__(self) -> None:
         self._waiters: dict[str, set[asyncio.Event]] = {}
+        self._versions: OrderedDict[str, int] = OrderedDict()
+        self._seen: weakref.WeakKeyDictionary[asyncio.Task, tuple[str, int]] = weakref.WeakKeyDictionary()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def version(self, job_id: str) -> int:
+        return self._versions.get(job_id, 0)
 
     def notify(self, job_id: str) -> None:
+        _on_loop(self._loop, lambda: self._notify(job_id))
+
+    def _notify(self, job_id: str) -> None:
+        self._versions[job_id] = self._versions.pop(job_id, 0) + 1
+        while len(self._versions) > self.MAX_JOBS:
+            self._versions.popitem(last=False)
         for ev in self._waiters.pop(job_id, set()):
             ev.set()
 
-    async def wait(self, job_id: str, timeout_s: float) -> None:
-        ev = asyncio.Event()
-        self._waiters.setdefault(job_id, set()).add(ev)
+    async def wait(self, job_id: str, timeout_s: float, since: int | None = None) -> None:
+        """Until the next notification of ``job_id`` or ``timeout_s``; at once if one came since
+        ``since`` (default: since this task's previous wait on the job returned)."""
+        self._loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        if since is None and task is not None:
+            last = self._seen.get(task)
+            since = last[1] if last is not None and last[0] == job_id else None
         try:
-            await asyncio.wait_for(ev.wait(), timeout_s)
-        except TimeoutError:
-            pass
+            if since is not None and self.version(job_id) > since:
+                return
+            ev = asyncio.Event()
+            self._waiters.setdefault(job_id, set()).add(ev)
+            try:
+                await asyncio.wait_for(ev.wait(), timeout_s)
+            except TimeoutError:
+                pass
+            finally:
+                waiters = self._waiters.get(job_id)
+                if waiters is not None:
+                    waiters.discard(ev)
+                    if not waiters:
+                        del self._waiters[job_id]
         finally:
-            waiters = self._waiters.get(job_id)
-            if waiters is not None:
-                waiters.discard(ev)
+            if task is not None:
+                self._seen[task] = (job_id, self.version(job_id))
 
 
 class StoreSink:
@@ -177,6 +229,7 @@ class CellRunner:
         self.current: tuple[str, Engine] | None = None
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
         self.interrupted_at_start: list[str] = []
 
@@ -184,10 +237,12 @@ class CellRunner:
         self.interrupted_at_start = await asyncio.to_thread(self.store.mark_interrupted, self.cell.name)
         if self.interrupted_at_start:
             log.warning("jobs interrupted by the last shutdown: %s (resume them by hand)", self.interrupted_at_start)
-        self._task = asyncio.create_task(self._loop(), name=f"cell-runner-{self.cell.name}")
+        self._loop = asyncio.get_running_loop()
+        self._task = asyncio.create_task(self._run_loop(), name=f"cell-runner-{self.cell.name}")
 
     def wake(self) -> None:
-        self._wake.set()
+        """Look for queued jobs now (safe from any thread)."""
+        _on_loop(self._loop, self._wake.set)
 
     async def shutdown(self) -> None:
         """Stop claiming; a running job is cancelled (the robot stops) and left interrupted."""
@@ -196,7 +251,7 @@ class CellRunner:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
 
-    async def _loop(self) -> None:
+    async def _run_loop(self) -> None:
         while not self._closing:
             job = await asyncio.to_thread(self.store.claim_next, self.cell.name)
             if job is None:

@@ -26,7 +26,7 @@ from conftest_db import PG_SLOW
 from metrology import planning
 from metrology.robot import builtin_model, model_to_dict
 from service.devices import build_cell
-from service.jobs import CellRunner, JobRequest
+from service.jobs import CellRunner, JobRequest, Notifier
 from service.settings import load_settings
 from service.store import Store
 from sim.cell import make_sim_cell
@@ -366,5 +366,105 @@ def test_a_resumed_run_numbers_its_passes_after_the_interrupted_ones(store_url: 
         assert [p["pass"] for p in store.poses(job["id"]) if p["sweep"] == "Q1-002"] == [2]
         sweeps = store.completed_sweeps(job["id"])
         assert len(sweeps) == CONFIGS and all(len(s["xyz_mm"]) == POINTS for s in sweeps)
+    finally:
+        store.close()
+
+
+# -- waking the readers of a job's events ----------------------------------------------------------
+
+
+def test_a_notify_from_another_thread_wakes_the_reader_at_once() -> None:
+    """Sync routes run in worker threads and notify from there."""
+
+    async def scenario() -> float:
+        n = Notifier()
+        threading.Timer(0.1, n.notify, args=("job",)).start()
+        t0 = time.perf_counter()
+        await n.wait("job", 3.0)
+        return time.perf_counter() - t0
+
+    assert asyncio.run(scenario()) < 1.0
+
+
+def test_a_notify_while_the_reader_reads_the_store_is_not_lost() -> None:
+    """An SSE reader queries the store between waits; a point committed during the query must
+    not wait for the reader's next timeout (1 s in the service) to be sent."""
+
+    async def scenario() -> None:
+        n = Notifier()
+        loop = asyncio.get_running_loop()
+        loop.call_later(0.05, n.notify, "job")
+        await n.wait("job", 3.0)  # woken
+        n.notify("job")  # ...while the reader was busy reading
+        t0 = time.perf_counter()
+        await n.wait("job", 3.0)
+        assert time.perf_counter() - t0 < 0.5, "the reader missed a notification"
+        since = n.version("job")  # the explicit form, for a reader that is not one task
+        n.notify("job")
+        t0 = time.perf_counter()
+        await n.wait("job", 3.0, since=since)
+        assert time.perf_counter() - t0 < 0.5
+
+    asyncio.run(scenario())
+
+
+def test_the_notifier_keeps_no_state_per_finished_job() -> None:
+    async def scenario() -> Notifier:
+        n = Notifier()
+        for k in range(getattr(Notifier, "MAX_JOBS", 4096) + 500):
+            job = f"job-{k}"
+            asyncio.get_running_loop().call_soon(n.notify, job)
+            await n.wait(job, 1.0)
+            await n.wait(job, 0.0)  # a timeout leaves nothing behind either
+        return n
+
+    n = asyncio.run(scenario())
+    assert n._waiters == {}
+    assert len(n._versions) == Notifier.MAX_JOBS
+
+
+@PG_SLOW
+def test_waking_the_runner_from_another_thread_claims_at_once(store_url: str, tmp_path) -> None:
+    """POST /v1/jobs (a sync route, in a worker thread) wakes the runner: the job must not wait
+    for the runner's next poll (1 s)."""
+    store = Store(store_url)
+    settings = load_settings(None, database_url=store_url, data_dir=tmp_path / "data")
+    req = JobRequest.model_validate(_body(_configs()))
+    plan = req.plan(model_to_dict(builtin_model("ha06"))).model_dump(mode="json")
+
+    async def scenario() -> float:
+        cell = build_cell(settings)
+        await cell.connect(1.0)
+        runner = CellRunner(store, cell, tmp_path / "data")
+        claimed: list[float] = []
+        claim = store.claim_next
+
+        def timed_claim(cell_name: str):
+            job = claim(cell_name)
+            if job is not None:
+                claimed.append(time.perf_counter())
+            return job
+
+        store.claim_next = timed_claim  # type: ignore[method-assign]
+        await runner.start()
+        await asyncio.sleep(0.1)  # the runner found nothing and sleeps up to 1 s
+        queued = time.perf_counter()
+
+        def post() -> None:
+            store.create_job(settings.cell, "ha06", plan, "tester", req.body_hash())
+            runner.wake()
+
+        threading.Thread(target=post).start()
+        try:
+            await asyncio.sleep(1.5)  # one timer: nothing else wakes the loop meanwhile
+            assert claimed, "never claimed"
+            return claimed[0] - queued
+        finally:
+            del store.claim_next
+            await runner.shutdown()
+            await cell.close(1.0)
+
+    try:
+        assert asyncio.run(scenario()) < 0.5
     finally:
         store.close()
