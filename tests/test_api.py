@@ -57,10 +57,14 @@ def conforms(r: httpx.Response, model: type[BaseModel], status: int = 200) -> di
 def response_model(spec: dict, method: str, path: str, status: int) -> type[BaseModel] | None:
     """The pydantic model a route declares for ``status`` in the OpenAPI document (None if none)."""
     from service.api import schemas
+    from service.api.routes import exports
 
     content = spec["paths"][path][method]["responses"][str(status)].get("content", {})
     ref = content.get("application/json", {}).get("schema", {}).get("$ref")
-    return getattr(schemas, ref.rsplit("/", 1)[1]) if ref else None
+    if not ref:
+        return None
+    name = ref.rsplit("/", 1)[1]
+    return getattr(schemas, name, None) or getattr(exports, name)
 
 
 def parse_sse(text: str) -> list[dict[str, Any]]:
@@ -171,6 +175,13 @@ async def test_every_route_answers_with_its_response_model(done):
             "url": f"/v1/models/{mid}/predict",
             "json": {"format": "arcpose.joints/1", "joints_deg": [[0, 10, 20, 30, 40, 50]]},
         },
+        ("get", "/v1/models/{model_id}/export"): {"url": f"/v1/models/{mid}/export", "params": {"format": "urdf"}},
+        ("post", "/v1/models/{model_id}/uncertainty"): {
+            "url": f"/v1/models/{mid}/uncertainty",
+            "json": {"format": "arcpose.joints/1", "joints_deg": [[0, 10, 20, 30, 40, 50]]},
+        },
+        ("get", "/v1/models/{model_id}/accuracy-map"): {"url": f"/v1/models/{mid}/accuracy-map"},
+        ("post", "/v1/models/{model_id}/recompute"): {"url": f"/v1/models/{mid}/recompute"},
         ("get", "/metrics"): {},
     }
     spec = app.openapi()

@@ -18,7 +18,7 @@ from starlette.websockets import WebSocketClose
 
 from service.api import problems
 from service.api.deps import Context, Reader
-from service.api.routes import health, jobs, offline
+from service.api.routes import exports, health, jobs, offline
 from service.devices import build_cell
 from service.jobs import CellRunner
 from service.metrics import Metrics
@@ -138,6 +138,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(health.router)
     app.include_router(jobs.router)
     app.include_router(offline.router)
+    app.include_router(exports.router)
 
     @app.get("/metrics", response_class=PlainTextResponse, tags=["metrics"])
     def prometheus(request: Request, _: Reader) -> Response:
