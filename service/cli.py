@@ -383,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     from service import cli_robot
 
     cli_robot.register(sub)  # arcpose robot joints|move
+    from service import cli_tracker
+
+    cli_tracker.register(sub)  # arcpose tracker measure, arcpose emulate
     from service import export_cli
 
     export_cli.register(sub)  # arcpose export, arcpose check
