@@ -356,7 +356,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--tracker-at", required=True, help="tracker position X,Y,Z in the robot base frame, mm")
     pl.add_argument("-o", "--output", required=True, help="joints file to write")
     pl.add_argument("--sweep", default="6x20", help="points x step in deg (default 6x20)")
-    pl.add_argument("--index", choices=("O1", "O3", "O4"), default="O1", help="observability index (default O1)")
+    pl.add_argument(
+        "--index",
+        choices=("O1", "O3", "O4", "I"),
+        default="O1",
+        help="selection criterion: observability index O1 (default), O3, O4, or I (I-optimal: the "
+        "mean predicted position variance over the workspace)",
+    )
     pl.add_argument("--pool", type=int, default=600, help="random candidates to choose from (default 600)")
     pl.add_argument("--half-angle", type=float, default=30.0, help="reflector acceptance half-angle, deg")
     pl.add_argument("--speed", type=float, default=30.0, help="joint speed for the motion-time order, deg/s")

@@ -36,7 +36,7 @@ class PlannedSet(BaseModel):
     model_config = ConfigDict(extra="forbid")
     count: int = Field(ge=3, le=2000)
     seed: int = 0
-    index: Literal["O1", "O3", "O4"] = "O1"
+    index: Literal["O1", "O3", "O4", "I"] = "O1"
     pool: int = Field(600, ge=10, le=20000)
 
 

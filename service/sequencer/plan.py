@@ -37,7 +37,7 @@ class AutoPlan(BaseModel):
     count: int = Field(56, ge=3, le=2000)
     validation_count: int = Field(56, ge=0, le=2000)
     pool: int = Field(600, ge=10, le=20000)
-    index: Literal["O1", "O3", "O4"] = "O1"
+    index: Literal["O1", "O3", "O4", "I"] = "O1"  # I: I-optimal, the mean predicted position variance
     seed: int = 0
     tracker_at_mm: tuple[float, float, float] | None = None  # robot base frame; None: ask the cell
     half_angle_deg: float = Field(30.0, gt=0.0, le=90.0)  # the reflector's acceptance half-angle
@@ -185,9 +185,10 @@ def auto_configurations(
     pool = planning.candidates(model, auto.pool + auto.validation_count, spec, view, rng)
     pool, val = pool[: auto.pool], pool[auto.pool :]
     sel = planning.select(model, pool, auto.count, spec, auto.index)
+    shown = auto.index if auto.index in planning.INDICES else "O1"  # the index reported
     cal = pool[sel]
     random_index = [
-        planning.observability(model, pool[rng.choice(len(pool), auto.count, replace=False)], spec, auto.index)
+        planning.observability(model, pool[rng.choice(len(pool), auto.count, replace=False)], spec, shown)
         for _ in range(20)
     ]
     speed = np.full(model.n_joints, math.radians(speed_deg_s))
@@ -201,8 +202,9 @@ def auto_configurations(
         planned = given
     shuffled = [planning.tour_time(cal[rng.permutation(len(cal))], spec, speed, accel, start) for _ in range(20)]
     report = {
-        "index": auto.index,
-        "index_planned": planning.observability(model, cal, spec, auto.index),
+        "criterion": auto.index,
+        "index": shown,
+        "index_planned": planning.observability(model, cal, spec, shown),
         "index_random_mean": float(np.mean(random_index)),
         "motion_time_planned_s": planned,
         "motion_time_selected_order_s": given,
