@@ -156,7 +156,7 @@ def test_instances_starting_together_on_a_fresh_database_all_migrate(store_url: 
             stderr=subprocess.PIPE,
             text=True,
         )
-        for _ in range(2)
+        for _ in range(3)
     ]
     for p in procs:  # imports done everywhere; then go
         assert p.stdout.readline().strip() == "ready", p.stderr.read()  # type: ignore[union-attr]
@@ -164,7 +164,7 @@ def test_instances_starting_together_on_a_fresh_database_all_migrate(store_url: 
         p.stdin.write("go\n")  # type: ignore[union-attr]
         p.stdin.flush()  # type: ignore[union-attr]
     errors = [(p.wait(60), p.stderr.read()) for p in procs]  # type: ignore[union-attr]
-    assert [rc for rc, _ in errors] == [0, 0], "\n".join(e.strip().splitlines()[-1] for rc, e in errors if rc)
+    assert [rc for rc, _ in errors] == [0, 0, 0], "\n".join(e.strip().splitlines()[-1] for rc, e in errors if rc)
     store = Store(store_url, migrate=False)
     try:
         assert _diffs(store, Base.metadata) == []

@@ -8,6 +8,8 @@ PostgreSQL), and a partial unique index allows at most one active motion job per
 
 from __future__ import annotations
 
+import sqlite3
+import time
 import uuid
 from collections.abc import Iterable
 from datetime import UTC, datetime
@@ -68,10 +70,22 @@ def job_dict(j: Job) -> dict[str, Any]:
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA busy_timeout=10000")
+    # WAL is a property of the file. Switching a new file to it needs a lock that SQLite does not
+    # wait for (it answers "database is locked" at once) if another connection, e.g. another
+    # instance starting at the same moment, holds one: try again until it is WAL.
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
+            if mode == "wal" or cur.execute("PRAGMA journal_mode=WAL").fetchone()[0] == "wal":
+                break
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+        time.sleep(0.02)
     cur.execute("PRAGMA synchronous=FULL")
     cur.execute("PRAGMA foreign_keys=ON")
-    cur.execute("PRAGMA busy_timeout=10000")
     cur.close()
 
 
