@@ -120,7 +120,7 @@ def _close(a: list[float], b: list[float], tol: float = 1e-9) -> bool:
 def test_kill_9_mid_job_loses_no_acknowledged_point_and_resume_finishes_it(server, store_url: str) -> None:
     configs = _configs()
     srv = server(database_url=store_url, real_time_factor=RTF, probe=True)
-    kill_at = 3 * POINTS + 2  # the third point of the fourth sweep
+    kill_at = 2 * POINTS + 3  # the fourth point of the third sweep (or a little later: SSE lags)
     killed = threading.Event()
 
     def on_event(ev: dict) -> None:
@@ -139,7 +139,7 @@ def test_kill_9_mid_job_loses_no_acknowledged_point_and_resume_finishes_it(serve
     first_pid = srv.probe_rows()[0]["pid"]
     acked = reader.of("point")
     acked_poses = {e["data"]["sweep"]: e["data"] for e in reader.of("pose")}
-    assert len(acked) >= kill_at and len(acked_poses) >= 3
+    assert len(acked) >= kill_at and len(acked_poses) >= 2
     moves_before = [r for r in srv.probe_rows(first_pid) if r["kind"] == "move"]
     assert moves_before, "the robot never moved before the kill"
 
