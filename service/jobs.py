@@ -187,8 +187,11 @@ class Notifier:
 class StoreSink:
     """Engine events into the store (committed), then a wake-up for readers."""
 
-    def __init__(self, store: Store, job_id: str, notifier: Notifier, metrics: Any = None) -> None:
+    def __init__(
+        self, store: Store, job_id: str, notifier: Notifier, metrics: Any = None, publisher: Any = None
+    ) -> None:
         self.store, self.job_id, self.notifier, self.metrics = store, job_id, notifier, metrics
+        self.publisher = publisher  # MQTT, for cell scheduling (service.mqtt)
         self.engine: Engine | None = None
         self.last_event_id = 0
 
@@ -196,6 +199,8 @@ class StoreSink:
         progress = self.engine.progress() if self.engine is not None else None
         if progress is not None and kind == "checkpoint":
             progress["done"] = data["done"]  # the sweep just finished counts
+        if progress is not None and kind == "skipped":
+            progress["done"] += 1  # a skipped sweep is finished too
         if kind == "state":
             eid = self.store.set_state(
                 self.job_id,
@@ -204,12 +209,16 @@ class StoreSink:
                 reason=data.get("reason"),
             )
         else:
-            eid = self.store.record(self.job_id, kind, data, progress if kind in ("point", "checkpoint") else None)
+            eid = self.store.record(
+                self.job_id, kind, data, progress if kind in ("point", "checkpoint", "skipped") else None
+            )
         if self.metrics is not None:
             self.metrics.event(kind, data)
         if eid is not None:
             self.last_event_id = eid
         self.notifier.notify(self.job_id)
+        if self.publisher is not None and (eid is not None or kind != "state"):
+            self.publisher.emit(self.job_id, kind, {**data, "progress": progress} if progress else data, eid)
 
 
 def _sweeps_from_store(rows: list[dict[str, Any]]) -> dict[str, Sweep]:
@@ -220,11 +229,19 @@ class CellRunner:
     """Claims this cell's queued jobs one at a time and runs them on the cell's devices."""
 
     def __init__(
-        self, store: Store, cell: Cell, data_dir: Path, device_timeout_s: float = 5.0, metrics: Any = None
+        self,
+        store: Store,
+        cell: Cell,
+        data_dir: Path,
+        device_timeout_s: float = 5.0,
+        metrics: Any = None,
+        publisher: Any = None,
     ) -> None:
         self.store, self.cell, self.data_dir = store, cell, Path(data_dir)
         self.device_timeout_s = device_timeout_s
         self.metrics = metrics
+        self.publisher = publisher
+        self._pending: tuple[str, dict[str, bool]] | None = None  # a claimed job still being planned
         self.notifier = Notifier()
         self.current: tuple[str, Engine] | None = None
         self._wake = asyncio.Event()
@@ -267,8 +284,11 @@ class CellRunner:
                 raise
             except Exception as exc:  # noqa: BLE001 - a job's failure must not stop the cell
                 log.exception("job %s failed outside the engine", job["id"])
-                await asyncio.to_thread(self.store.set_state, job["id"], "failed", f"{type(exc).__name__}: {exc}")
+                error = f"{type(exc).__name__}: {exc}"
+                eid = await asyncio.to_thread(self.store.set_state, job["id"], "failed", error)
                 self.notifier.notify(job["id"])
+                if self.publisher is not None:
+                    self.publisher.emit(job["id"], "state", {"state": "failed", "reason": error}, eid)
 
     def _resolve(self, job: dict[str, Any]) -> ResolvedPlan:
         plan = Plan.model_validate(job["plan"])
@@ -282,10 +302,15 @@ class CellRunner:
 
     async def _run(self, job: dict[str, Any]) -> None:
         job_id = job["id"]
-        resolved = await asyncio.to_thread(self._resolve, job)
+        requests = {"cancel": False, "pause": False}
+        self._pending = (job_id, requests)  # pause and cancel are taken while the plan resolves
+        try:
+            resolved = await asyncio.to_thread(self._resolve, job)
+        finally:
+            self._pending = None
         completed = _sweeps_from_store(await asyncio.to_thread(self.store.completed_sweeps, job_id))
         passes = await asyncio.to_thread(self.store.last_passes, job_id)
-        sink = StoreSink(self.store, job_id, self.notifier, self.metrics)
+        sink = StoreSink(self.store, job_id, self.notifier, self.metrics, self.publisher)
 
         async def save(cal: Calibration) -> None:
             await asyncio.to_thread(self._save_result, job_id, cal)
@@ -304,6 +329,10 @@ class CellRunner:
         engine.state = JobState.RUNNING  # claimed as running in the store
         sink.engine = engine
         self.current = (job_id, engine)
+        if requests["cancel"]:
+            engine.cancel()
+        elif requests["pause"]:
+            engine.pause()
         try:
             await engine.run()
         finally:
@@ -325,8 +354,32 @@ class CellRunner:
                 folder / "poses_validation.json", formats.poses_to_dict(cal.validation_fits, cal.sigma_mm)
             )
         error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, folder / "plots")
+        from service import export_cli
+
+        export_cli.write_accuracy_map(cal, folder)
+        formats.write_json(
+            folder / "provenance.json", export_cli.provenance_from_store(self.store, job_id, model, self.cell)
+        )
         self.store.save_result(job_id, {"report": report, "model": model}, model_id)
 
     # -- control from the API ----------------------------------------------------------------
     def engine_for(self, job_id: str) -> Engine | None:
         return self.current[1] if self.current is not None and self.current[0] == job_id else None
+
+    def handles(self, job_id: str) -> bool:
+        """Whether this runner holds the job (running, or claimed and still being planned)."""
+        return self.engine_for(job_id) is not None or (self._pending is not None and self._pending[0] == job_id)
+
+    def request(self, job_id: str, action: str) -> bool:
+        """Pause, resume or cancel a job this runner holds; call on the event loop."""
+        engine = self.engine_for(job_id)
+        if engine is not None:
+            return {"pause": engine.pause, "resume": engine.resume, "cancel": engine.cancel}[action]()
+        if self._pending is None or self._pending[0] != job_id:
+            return False
+        requests = self._pending[1]
+        if action == "resume":
+            requests["pause"] = False
+        else:
+            requests[action] = True
+        return True

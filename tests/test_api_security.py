@@ -62,10 +62,11 @@ async def test_every_route_but_health_needs_a_token_with_its_declared_scope(api)
                 continue
             assert len(scopes) == 1 and scopes[0] in SCOPES, (method, path, scopes)
             scope = scopes[0]
-            # The scopes the issue asks for: read for GETs and offline routes, operate for motion, admin for audit.
+            # The scopes the issue asks for: read for GETs and offline routes (fits, calibrations and
+            # everything on stored models), operate for motion, admin for audit.
             if path == "/v1/audit":
                 assert scope == "admin"
-            elif method == "get" or path in ("/v1/fits", "/v1/calibrations") or path.endswith("/predict"):
+            elif method == "get" or path in ("/v1/fits", "/v1/calibrations") or path.startswith("/v1/models/"):
                 assert scope == "read", (method, path)
             else:
                 assert scope == "operate", (method, path)

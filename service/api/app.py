@@ -117,14 +117,27 @@ def create_app(settings: Settings) -> FastAPI:
         store = Store(settings.database_url)
         cell = build_cell(settings)
         await cell.connect(settings.device_timeout_s)
-        runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics)
-        app.state.ctx = Context(settings, store, cell, runner, metrics)
+        publisher = None
+        if settings.mqtt is not None:
+            from service.mqtt import MqttPublisher
+
+            publisher = MqttPublisher(settings.mqtt, settings.cell, VERSION)
+            await publisher.start()
+        runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics, publisher)
+        app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
         await runner.start()
+        if publisher is not None:
+            for job_id in runner.interrupted_at_start:
+                publisher.emit(
+                    job_id, "state", {"state": "interrupted", "reason": "the service stopped during the job"}
+                )
         try:
             yield
         finally:
             await runner.shutdown()
             await cell.close(settings.device_timeout_s)
+            if publisher is not None:
+                await publisher.stop()
             store.close()
 
     app = FastAPI(

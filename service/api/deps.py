@@ -22,6 +22,7 @@ class Context:
     cell: Cell
     runner: CellRunner
     metrics: Any
+    publisher: Any = None  # service.mqtt.MqttPublisher when [mqtt] is configured
 
 
 def get_context(request: Request) -> Context:

@@ -158,8 +158,7 @@ class Engine:
             return False
         self._pause_requested = False
         self._resume.set()
-        if self.state == JobState.PAUSING:
-            self._set(JobState.RUNNING)
+        self._set(JobState.RUNNING)  # at once; the engine pauses again if the robot is not ready
         return True
 
     def cancel(self) -> bool:
@@ -181,6 +180,7 @@ class Engine:
         skipped: list[str] = []
         calibration = None
         error = None
+        final, reason = JobState.SUCCEEDED, None
         if self.state == JobState.QUEUED:
             self._set(JobState.RUNNING)
         try:
@@ -200,33 +200,33 @@ class Engine:
                 self.done += 1
             await self._stop_all()
             if self.identify:
-                calibration = self._identify(sweeps)
+                # In a worker thread: identification takes 0.1-1 s, and the loop serves the API.
+                calibration = await asyncio.to_thread(self._identify, sweeps)
                 if self.on_calibrated is not None:
                     await self.on_calibrated(calibration)
-            self._set(JobState.SUCCEEDED)
         except Cancelled:
-            self._set(JobState.CANCELLED, "cancelled by request")
+            final, reason = JobState.CANCELLED, "cancelled by request"
         except (DeviceError, InputError, SweepFailed, ValueError) as exc:
             error = f"{type(exc).__name__}: {exc}"
-            self._set(JobState.FAILED, error)
+            final, reason = JobState.FAILED, error
         except asyncio.CancelledError:
             # The task running us was cancelled: the service is shutting down mid-job. The robot
             # is stopped below; the job is left interrupted, for an operator to resume.
             error = "the service stopped during the job"
-            self._set(JobState.INTERRUPTED, error)
+            final, reason = JobState.INTERRUPTED, error
             raise
         except BaseException as exc:
             error = f"{type(exc).__name__}: {exc}"
-            self._set(JobState.FAILED, error)
+            final, reason = JobState.FAILED, error
             raise
         finally:
             await self._stop_all()
-        result = RunResult(self.state, sweeps, skipped, calibration, error, dict(self.counters))
-        self.sink.emit(
-            "result",
-            {"state": self.state.value, "skipped": skipped, "error": error, "counters": self.counters},
-        )
-        return result
+            # The result comes before the terminal state, so a stream that ends there has it.
+            self.sink.emit(
+                "result", {"state": final.value, "skipped": skipped, "error": error, "counters": self.counters}
+            )
+            self._set(final, reason)
+        return RunResult(self.state, sweeps, skipped, calibration, error, dict(self.counters))
 
     def _identify(self, sweeps: dict[str, list[Sweep]]) -> Calibration:
         cal = sweeps["calibration"]
@@ -289,7 +289,8 @@ class Engine:
                 break
             self._set(JobState.PAUSED, f"robot is {self.robot.state.value}: reset it, then resume")
         self._pause_requested = False
-        self._set(JobState.RUNNING)
+        if self.state != JobState.RUNNING:
+            self._set(JobState.RUNNING)
 
     async def _run_task(self, task: SweepTask) -> Sweep | None:
         attempts = 0

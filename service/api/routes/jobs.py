@@ -31,7 +31,7 @@ from service.api.schemas import (
     ResultOut,
 )
 from service.jobs import JobRequest
-from service.sequencer.engine import TERMINAL, JobState
+from service.sequencer.engine import MIN_CALIBRATION_SWEEPS, TERMINAL, JobState
 from service.store import IdempotencyConflict
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
@@ -143,6 +143,8 @@ async def create_job(
     job, created = await run_in_threadpool(_create_job, ctx, req, who, idempotency_key)
     if created:
         ctx.runner.wake()
+        if ctx.publisher is not None:
+            ctx.publisher.emit(job["id"], "state", {"state": "queued"})
     return job_out(job)
 
 
@@ -150,6 +152,13 @@ def _create_job(ctx: Ctx, req: JobRequest, who: str, idempotency_key: str | None
     if req.robot != ctx.cell.model.name:
         raise Problem(409, f"this cell's robot is {ctx.cell.model.name!r}, not {req.robot!r}")
     _check_targets(ctx, req)
+    count = req.configurations.planned.count if req.configurations.planned else len(req.configurations.joints_deg)
+    if count < MIN_CALIBRATION_SWEEPS:
+        raise Problem(
+            422,
+            f"configurations: {count} calibration sweeps; a calibration needs at least {MIN_CALIBRATION_SWEEPS}",
+            where="configurations",
+        )
     plan = req.plan(model_to_dict(ctx.cell.model))
     try:
         job, created = ctx.store.create_job(
@@ -183,10 +192,10 @@ def get_job(job_id: str, ctx: Ctx, _: Reader) -> JobOut:
 
 async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
     job = await run_in_threadpool(_job, ctx, job_id)
-    engine = ctx.runner.engine_for(job_id)
+    held = ctx.runner.handles(job_id)
     ok = False
-    if engine is not None:  # on the event loop, where the engine runs
-        ok = {"pause": engine.pause, "resume": engine.resume, "cancel": engine.cancel}[action]()
+    if held:  # on the event loop, where the engine runs
+        ok = ctx.runner.request(job_id, action)
     elif action == "cancel" and job["state"] == "queued":
         changed = await run_in_threadpool(
             ctx.store.set_state, job_id, "cancelled", reason=f"cancelled by {who}", only_from=["queued"]
@@ -198,12 +207,14 @@ async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
     if not ok:
         where = (
             ""
-            if engine is not None or job["state"] in {s.value for s in TERMINAL} or job["state"] == "queued"
+            if held or job["state"] in {s.value for s in TERMINAL} or job["state"] == "queued"
             else " (it runs on another instance)"
         )
         raise Problem(409, f"cannot {action} a job that is {job['state']}{where}")
     await run_in_threadpool(ctx.store.audit, who, action, job_id, {"from_state": job["state"]})
     ctx.runner.notifier.notify(job_id)
+    if not held and ctx.publisher is not None:  # a queued job cancelled, an interrupted one requeued
+        ctx.publisher.emit(job_id, "state", {"state": "cancelled" if action == "cancel" else "queued"})
     return job_out(await run_in_threadpool(_job, ctx, job_id))
 
 
