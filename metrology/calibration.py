@@ -137,6 +137,7 @@ def statistics(model: RobotModel, fits: PoseFits) -> dict[str, Any]:
 
 
 MODELS = ("geometric", "compliant", "auto")
+MIN_CALIBRATION_SWEEPS = 8  # fewer cannot pin down the 27-odd parameters of a 6-axis arm
 AUTO_GAIN = 0.95  # auto keeps the compliant model only if it predicts at least 5 % better
 CV_FOLDS = 5
 
@@ -174,6 +175,8 @@ def _held_out_errors(model: RobotModel, fits: PoseFits) -> np.ndarray:
 def _compliance_helps(e_geo: np.ndarray, e_comp: np.ndarray) -> bool:
     """The compliant model predicts held-out poses better, beyond chance: at least 5 % lower mean
     error, and lower squared errors pose by pose by more than two standard errors."""
+    if len(e_geo) == 0:
+        return False  # nothing held out to judge by: keep the simpler model
     d = e_geo**2 - e_comp**2
     significant = d.mean() > 2.0 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else False
     return bool(e_comp.mean() < AUTO_GAIN * e_geo.mean() and significant)
@@ -216,6 +219,8 @@ def calibrate(
         raise ValueError(f"unknown identification mode {mode!r}")
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}; expected one of {MODELS}")
+    if len(sweeps) < MIN_CALIBRATION_SWEEPS:
+        raise InputError("sweeps", f"has {len(sweeps)} sweeps; a calibration needs at least {MIN_CALIBRATION_SWEEPS}")
     n = nominal.n_joints
     for name, group in (("sweeps", sweeps), ("validation", validation or [])):
         for i, s in enumerate(group):
@@ -249,7 +254,10 @@ def calibrate(
             {
                 "chosen": "compliant" if keep else "geometric",
                 "by": how,
-                "mean_error_mm": {"geometric": float(e_geo.mean()), "compliant": float(e_comp.mean())},
+                "mean_error_mm": {
+                    "geometric": float(e_geo.mean()) if len(e_geo) else None,
+                    "compliant": float(e_comp.mean()) if len(e_comp) else None,
+                },
             }
         )
     else:
@@ -285,4 +293,6 @@ def _cross_validate(
         held = _subset(fits, ~train)
         errors["geometric"].append(_held_out_errors(identify(rigid, data).model, held))
         errors["compliant"].append(_held_out_errors(identify(rigid, data, compliance=terms).model, held))
+    if not errors["geometric"]:
+        return np.zeros(0), np.zeros(0)
     return np.concatenate(errors["geometric"]), np.concatenate(errors["compliant"])

@@ -107,7 +107,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     )
     sel = cal.selection
     if sel.get("requested") == "auto":
-        e = sel["mean_error_mm"]
+        e = {k: float("nan") if v is None else v for k, v in sel["mean_error_mm"].items()}
         print(
             f"model selection ({sel['by']}): geometric {e['geometric']:.4f} mm, compliant {e['compliant']:.4f} mm "
             f"-> {sel['chosen']}"

@@ -257,3 +257,17 @@ def test_console_script_runs_the_example(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert "validation (n=56)" in res.stdout
+
+
+def test_calibrate_needs_eight_sweeps_and_copes_with_few(tmp_path, capsys, docs):
+    few = copy.deepcopy(docs[0])
+    few["sweeps"] = few["sweeps"][:5]
+    s = _write(tmp_path / "few.json", few)
+    code, _, err = _run(capsys, "calibrate", str(s), "--robot", "ha06", "--report", str(tmp_path / "r.json"))
+    assert code == 2 and "sweeps: has 5 sweeps; a calibration needs at least 8" in err
+    assert not (tmp_path / "r.json").exists()
+    eight = copy.deepcopy(docs[0])
+    eight["sweeps"] = eight["sweeps"][:8]  # too few to cross-validate: auto keeps the geometric model
+    code, out, err = _run(capsys, "calibrate", str(_write(tmp_path / "eight.json", eight)), "--robot", "ha06")
+    assert code == 0, err
+    assert "-> geometric" in out

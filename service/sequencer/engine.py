@@ -39,7 +39,7 @@ from drivers.interfaces import (
     Tracker,
     validate_target,
 )
-from metrology.calibration import Calibration, calibrate, fit_sweeps
+from metrology.calibration import MIN_CALIBRATION_SWEEPS, Calibration, calibrate, fit_sweeps
 from metrology.errors import InputError
 from metrology.sweep import Sweep
 from service.sequencer.plan import ResolvedPlan, SweepTask
@@ -47,7 +47,6 @@ from service.sequencer.sinks import MemorySink, Sink
 from service.sequencer.steps import Step, sweep_steps
 
 log = logging.getLogger(__name__)
-MIN_CALIBRATION_SWEEPS = 8
 
 
 class Stoppable(Protocol):
