@@ -19,7 +19,7 @@ settings.register_profile("thorough", deadline=None, max_examples=3000, suppress
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "arcpose"))
 
 # Fixtures of the service, tracker and robot tests live in their own plugin modules.
-pytest_plugins = ["conftest_api", "conftest_tracker", "robot_options"]
+pytest_plugins = ["conftest_api", "conftest_db", "conftest_tracker", "robot_options"]
 
 VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
 
