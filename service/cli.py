@@ -248,7 +248,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"arcpose serving cell {settings.cell!r} on http://{settings.host}:{settings.port} "
         f"({'simulated cell' if settings.simulated else 'real devices'}, database {settings.database_url})"
     )
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=10)
+    from service.server import StoppingServer
+
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=10
+    )
+    StoppingServer(config).run()
     return 0
 
 

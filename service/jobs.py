@@ -149,6 +149,11 @@ class Notifier:
     def notify(self, job_id: str) -> None:
         _on_loop(self._loop, lambda: self._notify(job_id))
 
+    def notify_all(self) -> None:
+        """Wake every waiting reader (the service is stopping)."""
+        for job_id in list(self._waiters):
+            self.notify(job_id)
+
     def _notify(self, job_id: str) -> None:
         self._versions[job_id] = self._versions.pop(job_id, 0) + 1
         while len(self._versions) > self.MAX_JOBS:
@@ -257,6 +262,10 @@ class CellRunner:
         self._loop = asyncio.get_running_loop()
         self._task = asyncio.create_task(self._run_loop(), name=f"cell-runner-{self.cell.name}")
 
+    @property
+    def closing(self) -> bool:
+        return self._closing
+
     def wake(self) -> None:
         """Look for queued jobs now (safe from any thread)."""
         _on_loop(self._loop, self._wake.set)
@@ -264,6 +273,7 @@ class CellRunner:
     async def shutdown(self) -> None:
         """Stop claiming; a running job is cancelled (the robot stops) and left interrupted."""
         self._closing = True
+        self.notifier.notify_all()  # event streams notice and end
         if self._task is not None:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)

@@ -20,7 +20,6 @@ from typing import Any
 
 import httpx
 import numpy as np
-import pytest
 from conftest_db import PG_SLOW
 
 from metrology import planning
@@ -284,11 +283,6 @@ def test_sigterm_stops_the_robot_and_leaves_the_job_interrupted(server, store_ur
         assert c.get(f"/v1/jobs/{job_id}").json()["state"] == "interrupted"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="service bug: on SIGTERM uvicorn first waits (timeout_graceful_shutdown=10 s) for open SSE "
-    "streams to end, and only then does the lifespan stop the runner: the job goes on moving the robot",
-)
 def test_sigterm_with_an_open_event_stream_stops_the_robot_promptly(server) -> None:
     srv = server(real_time_factor=RTF, probe=True)
     pid = srv.pid

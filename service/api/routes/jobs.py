@@ -336,8 +336,8 @@ async def events(
                 for ev in final:
                     yield _sse(ev)
                 return
-            if await request.is_disconnected():
-                return
+            if ctx.runner.closing or await request.is_disconnected():
+                return  # the service is stopping, or the reader left
             await ctx.runner.notifier.wait(job_id, 1.0)
             idle += 1.0
             if idle >= 15.0:
