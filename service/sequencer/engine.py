@@ -125,6 +125,7 @@ class Engine:
         self._passes: dict[str, int] = dict(passes or {})
         self._t0: float | None = None
         self._measured_here = 0
+        self._last_extras: dict[str, float] = {}
         self.state = JobState.QUEUED
         self.reason: str | None = None
         self.current: Step | None = None
@@ -348,6 +349,7 @@ class Engine:
                         "pass": run,
                         "joints_deg": list(q),
                         "xyz_mm": list(p),
+                        **self._last_extras,
                     },
                 )
             elif step.kind == "fit":
@@ -420,10 +422,22 @@ class Engine:
             elif moved > tol:
                 last = f"robot moved {math.degrees(moved):.4f} deg while measuring"
             else:
+                self._last_extras = measurement_extras(m)
                 return tuple(float(v) for v in after), tuple(float(v) for v in m.xyz_mm)
             self.counters["rejected_points"] += 1
             self.sink.emit("rejected_point", {"sweep": step.sweep_id, "point": step.point, "reason": last})
         raise SweepFailed(f"point {step.point} not measured after {self.plan.measure_retries + 1} tries ({last})")
+
+
+def measurement_extras(m: Any) -> dict[str, float]:
+    """What the instrument told about a point besides its position (provenance): its sigma and,
+    where the driver gives them, temperature, pressure and humidity."""
+    out = {}
+    for key in ("sigma_mm", "temperature_c", "pressure_hpa", "humidity_pct"):
+        v = getattr(m, key, None)
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+            out[key] = float(v)
+    return out
 
 
 class NotReadyError(DeviceError):
