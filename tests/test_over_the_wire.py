@@ -4,6 +4,7 @@ process. The two calibrations must agree within their noise."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import numpy as np
@@ -90,3 +91,58 @@ async def test_a_job_over_modbus_and_emscon_matches_the_in_process_sim(api, tmp_
     after_local = local.statistics["validation"]["after"]["position_mm"]["mean"]
     assert after_wire < 0.05 and after_local < 0.05
     assert np.isfinite(after_wire / after_local)
+
+
+async def test_the_api_answers_within_100_ms_while_a_ur_move_is_in_progress(api):
+    """ur-rtde's calls block and hold the GIL; the driver keeps them in a worker process, so the
+    service's event loop, and the API, stay responsive while the robot moves."""
+    pytest.importorskip("rtde_control", reason="ur-rtde==1.6.5 is not installed")
+    import time
+
+    from robot_options import loopback_host
+
+    from metrology import planning
+    from metrology.robot import builtin_model
+    from sim.emulators.ur import URControllerProcess
+
+    ur = builtin_model("ur5e")
+    configs = planning.candidates(ur, 8, planning.SweepSpec(), None, np.random.default_rng(0))
+    with URControllerProcess(loopback_host(), real_time_factor=1.0, model="ur5e") as emu:
+        tracker_emu = await EmsconEmulator(make_sim_cell("ur5e", seed=1, connected=True).tracker).start("127.0.0.1", 0)
+        try:
+            settings = {
+                "robot_model": "ur5e",
+                "robot": {"driver": "ur", "host": emu.host},
+                "tracker": {"driver": "emscon", "url": tracker_emu.url, "at_mm": [2000.0, 0.0, 500.0]},
+                "tokens": TOKENS,
+            }
+            async with api(**settings) as (app, client):
+                body = {
+                    "robot": "ur5e",
+                    "configurations": {"joints_deg": np.degrees(configs).tolist()},
+                    "settle_s": 0,
+                    "speed_deg_s": 20,
+                    "model": "geometric",
+                }
+                r = await client.post("/v1/jobs", json=body, headers=bearer(OPERATE))
+                assert r.status_code == 202, r.text
+                jid = r.json()["id"]
+                moving, latencies = 0, []
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline and moving < 40:
+                    t0 = time.perf_counter()
+                    got = await client.get(f"/v1/jobs/{jid}", headers=bearer(READ))
+                    dt = time.perf_counter() - t0
+                    assert got.status_code == 200
+                    if app.state.ctx.cell.robot.state.value == "moving":
+                        moving += 1
+                        latencies.append(dt)
+                    await asyncio.sleep(0.02)
+                await client.post(f"/v1/jobs/{jid}/cancel", headers=bearer(OPERATE))
+                await wait_for(client, jid, timeout_s=30, headers=bearer(READ))
+        finally:
+            await tracker_emu.aclose()
+    assert moving >= 20, f"only {moving} answers while the UR moved"
+    latencies.sort()
+    p95 = latencies[int(0.95 * (len(latencies) - 1))]
+    assert p95 < 0.100, f"p95 {p95 * 1000:.0f} ms, max {latencies[-1] * 1000:.0f} ms while the UR moved"
