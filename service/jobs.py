@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from metrology.calibration import Calibration
-from metrology.robot import model_to_dict
+from metrology.robot import model_from_dict, model_to_dict
 from metrology.sweep import Sweep
 from service import formats
 from service.devices import Cell
@@ -70,6 +70,9 @@ class JobRequest(BaseModel):
     identification: Literal["points", "poses"] = "points"
     joint_noise_deg: float = Field(0.0, ge=0.0, le=1.0)
     model: Literal["geometric", "compliant", "auto"] = "auto"
+    kind: Literal["calibration", "check"] = "calibration"  # check: a drift check against a stored model
+    model_id: str | None = None  # the stored model a check measures against
+    threshold_mm: float = Field(0.1, gt=0.0, le=100.0)  # a check's verdict: worst pose error to still be good
 
     def body_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
@@ -79,6 +82,8 @@ class JobRequest(BaseModel):
         cal, val = self.configurations, self.validation
         auto = None
         planned = cal.planned or (val.planned if val is not None else None)
+        if self.kind == "check":  # the runner plans a check's configurations for sensitivity
+            planned = None
         if planned is not None:
             auto = AutoPlan(
                 count=cal.planned.count if cal.planned else 3,
@@ -101,6 +106,10 @@ class JobRequest(BaseModel):
             identification=self.identification,
             joint_noise_deg=self.joint_noise_deg,
             kinematic_model=self.model,
+            kind=self.kind,
+            check_model_id=self.model_id,
+            check_threshold_mm=self.threshold_mm,
+            check_count=cal.planned.count if cal.planned else 8,
         )
 
 
@@ -305,10 +314,36 @@ class CellRunner:
         stored = self.store.job_tasks(job["id"])
         if stored:
             return ResolvedPlan(plan, plan.model(), tasks_from_json(stored), {})
+        if plan.kind == "check" and plan.configurations_deg is None:
+            from service import export_cli
+
+            model = self._check_model(plan)
+            at = self.cell.tracker_at_mm or export_cli.tracker_in_base_mm(model)
+            q = export_cli.check_configurations(model, plan.check_count, plan.sweep.spec(), at, 0)
+            plan = plan.model_copy(update={"configurations_deg": np.degrees(q).tolist()})
         start = None
         resolved = resolve(plan, self.cell.tracker_at_mm, start)
         self.store.set_tasks(job["id"], tasks_to_json(resolved.tasks))
         return resolved
+
+    def _check_model(self, plan: Plan):
+        stored = self.store.get_model(plan.check_model_id or "")
+        if stored is None:
+            raise ValueError(f"the check's model {plan.check_model_id!r} is not stored")
+        return model_from_dict(stored["model"])
+
+    def _save_check(self, job_id: str, plan: Plan, sweeps: dict[str, list[Sweep]]) -> None:
+        from service import export_cli
+
+        stored = self.store.get_model(plan.check_model_id or "")
+        model = model_from_dict(stored["model"])
+        cov = export_cli.report_covariance((stored.get("statistics") or {}), model.n_joints)
+        doc = export_cli.assess(
+            model, sweeps["calibration"], plan.check_threshold_mm, cov, tolerances=plan.tolerances.tolerances()
+        )
+        doc.update({"cell": self.cell.name, "model_id": plan.check_model_id, "job_id": job_id})
+        formats.write_json(self.data_dir / "jobs" / job_id / "check.json", doc)
+        self.store.save_result(job_id, {"check": doc}, plan.check_model_id)
 
     async def _run(self, job: dict[str, Any]) -> None:
         job_id = job["id"]
@@ -325,6 +360,11 @@ class CellRunner:
         async def save(cal: Calibration) -> None:
             await asyncio.to_thread(self._save_result, job_id, cal)
 
+        async def save_check(sweeps: dict[str, list[Sweep]]) -> None:
+            await asyncio.to_thread(self._save_check, job_id, resolved.plan, sweeps)
+
+        check = resolved.plan.kind == "check"
+
         engine = Engine(
             self.cell.robot,
             self.cell.tracker,
@@ -334,6 +374,8 @@ class CellRunner:
             device_timeout_s=self.device_timeout_s,
             completed=completed,
             on_calibrated=save,
+            on_measured=save_check if check else None,
+            identify=not check,
             passes=passes,
         )
         engine.state = JobState.RUNNING  # claimed as running in the store

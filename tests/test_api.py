@@ -167,6 +167,7 @@ async def test_every_route_answers_with_its_response_model(done):
         ("get", "/v1/jobs/{job_id}/report/{path}"): {"url": f"/v1/jobs/{jid}/report/report.json"},
         ("get", "/v1/jobs/{job_id}/events"): {"url": f"/v1/jobs/{jid}/events"},
         ("get", "/v1/audit"): {},
+        ("get", "/v1/checks"): {},
         ("post", "/v1/fits"): {"json": sweeps},
         ("post", "/v1/calibrations"): {"url": "calibrate"},
         ("get", "/v1/models"): {},
@@ -931,3 +932,31 @@ async def test_live_events_reconnect_with_last_event_id_and_end_after_a_terminal
     assert [e["event"] for e in full[len(live) :]] in ([], ["result"])  # only the run's summary may follow
     states = [e["data"]["state"] for e in live if e["event"] == "state"]
     assert states[-1] == "cancelled"
+
+
+async def test_a_check_job_measures_against_a_stored_model_and_keeps_a_history(api):
+    """Drift check as a job kind: a few sensitive configurations measured against a stored model,
+    a verdict, and the cell's history of checks (GET /v1/checks)."""
+    from service.api.schemas import CheckPage, ResultOut
+
+    async with api() as (app, client):
+        r = await client.post("/v1/jobs", json=small_job(model="geometric"))
+        job = await wait_for(client, r.json()["id"])
+        assert job["state"] == "succeeded", job
+        mid = job["model_id"]
+        bad = await client.post("/v1/jobs", json={**small_job(), "kind": "check", "model_id": "nope"})
+        problem(bad, 422, "model_id")
+        for _ in range(2):
+            r = await client.post(
+                "/v1/jobs",
+                json={**small_job(), "kind": "check", "model_id": mid, "configurations": {"planned": {"count": 5}}},
+            )
+            assert r.status_code == 202, r.text
+            check = await wait_for(client, r.json()["id"])
+            assert check["state"] == "succeeded", check
+        res = conforms(await client.get(f"/v1/jobs/{check['id']}/result"), ResultOut)
+        assert res["check"]["verdict"] == "still-good" and res["check"]["summary"]["n"] == 5
+        history = conforms(await client.get("/v1/checks"), CheckPage)["items"]
+        assert len(history) == 2 and history[0]["job_id"] == check["id"]
+        assert all(h["verdict"] == "still-good" and 0 < h["max_error_mm"] < 0.1 for h in history)
+        await wait_idle(app)

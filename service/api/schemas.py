@@ -119,8 +119,9 @@ class PoseList(BaseModel):
 class ResultOut(BaseModel):
     job_id: str
     model_id: str | None
-    model: dict[str, Any] = Field(description="the calibrated model, arcpose.robot/1")
-    report: dict[str, Any] = Field(description="arcpose.report/1")
+    model: dict[str, Any] = Field(description="the calibrated model, arcpose.robot/1 (a check: the model checked)")
+    report: dict[str, Any] = Field(description="arcpose.report/1 (empty for a check)")
+    check: dict[str, Any] | None = Field(None, description="a check job's arcpose.check/1 document")
 
 
 class ReportIndex(BaseModel):
@@ -182,3 +183,19 @@ class AuditEntry(BaseModel):
 
 class AuditPage(BaseModel):
     items: list[AuditEntry]
+
+
+class CheckOut(BaseModel):
+    job_id: str
+    cell: str
+    model_id: str | None
+    checked_at: str | None
+    verdict: str
+    threshold_mm: float
+    max_error_mm: float
+    rms_error_mm: float
+    check: dict[str, Any] = Field(description="the arcpose.check/1 document")
+
+
+class CheckPage(BaseModel):
+    items: list[CheckOut]

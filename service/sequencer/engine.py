@@ -108,6 +108,7 @@ class Engine:
         also_stop: Sequence[Stoppable] = (),
         completed: Mapping[str, Sweep] | None = None,
         on_calibrated: Callable[[Calibration], Awaitable[None]] | None = None,
+        on_measured: Callable[[dict[str, list[Sweep]]], Awaitable[None]] | None = None,
         passes: Mapping[str, int] | None = None,
     ) -> None:
         self.robot, self.tracker, self.resolved = robot, tracker, resolved
@@ -119,6 +120,7 @@ class Engine:
         self.identify = identify
         self.stoppables: tuple[Stoppable, ...] = (robot, *also_stop)
         self.on_calibrated = on_calibrated  # stores the result before the run reports success
+        self.on_measured = on_measured  # without identification: e.g. a drift check's assessment
         self.completed = dict(completed or {})  # sweeps measured by an earlier, interrupted run
         # The last pass of each sweep that an earlier run started: this run's passes count on from
         # there, so (sweep, pass) always names one measurement of a sweep, across restarts.
@@ -204,6 +206,8 @@ class Engine:
                 calibration = await asyncio.to_thread(self._identify, sweeps)
                 if self.on_calibrated is not None:
                     await self.on_calibrated(calibration)
+            elif self.on_measured is not None:
+                await self.on_measured(sweeps)
         except Cancelled:
             final, reason = JobState.CANCELLED, "cancelled by request"
         except (DeviceError, InputError, SweepFailed, ValueError) as exc:

@@ -79,6 +79,10 @@ class Plan(BaseModel):
     identification: Literal["points", "poses"] = "points"
     joint_noise_deg: float = Field(0.0, ge=0.0, le=1.0)  # read-back noise of the joint angles
     kinematic_model: Literal["geometric", "compliant", "auto"] = "auto"  # joint compliance under gravity?
+    kind: Literal["calibration", "check"] = "calibration"  # check: measure against a stored model
+    check_model_id: str | None = None
+    check_threshold_mm: float = Field(0.1, gt=0.0, le=100.0)
+    check_count: int = Field(8, ge=3, le=200)  # configurations a check plans when none are given
 
     @field_validator("configurations_deg", "validation_deg")
     @classmethod

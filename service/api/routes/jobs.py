@@ -20,6 +20,8 @@ from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.schemas import (
     AuditEntry,
     AuditPage,
+    CheckOut,
+    CheckPage,
     JobOut,
     JobPage,
     PointOut,
@@ -153,7 +155,10 @@ def _create_job(ctx: Ctx, req: JobRequest, who: str, idempotency_key: str | None
         raise Problem(409, f"this cell's robot is {ctx.cell.model.name!r}, not {req.robot!r}")
     _check_targets(ctx, req)
     count = req.configurations.planned.count if req.configurations.planned else len(req.configurations.joints_deg)
-    if count < MIN_CALIBRATION_SWEEPS:
+    if req.kind == "check":
+        if not req.model_id or ctx.store.get_model(req.model_id) is None:
+            raise Problem(422, f"model_id: a check needs a stored model, {req.model_id!r} is none", where="model_id")
+    elif count < MIN_CALIBRATION_SWEEPS:
         raise Problem(
             422,
             f"configurations: {count} calibration sweeps; a calibration needs at least {MIN_CALIBRATION_SWEEPS}",
@@ -264,6 +269,15 @@ def result(job_id: str, ctx: Ctx, _: Reader) -> ResultOut:
     r = ctx.store.result(job_id)
     if r is None:
         raise Problem(404, f"job {job_id!r} has no result (yet)")
+    if "check" in r["report"]:
+        stored = ctx.store.get_model(r["model_id"] or "")
+        return ResultOut(
+            job_id=job_id,
+            model_id=r["model_id"],
+            model=stored["model"] if stored else {},
+            report={},
+            check=r["report"]["check"],
+        )
     return ResultOut(job_id=job_id, model_id=r["model_id"], model=r["report"]["model"], report=r["report"]["report"])
 
 
@@ -347,6 +361,37 @@ async def events(
     return StreamingResponse(
         stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
     )
+
+
+@router.get("/checks", response_model=CheckPage)
+def checks(ctx: Ctx, _: Reader, limit: int = Query(100, ge=1, le=1000)) -> CheckPage:
+    """This cell's drift-check history, newest first: verdict and worst error of each check job."""
+    jobs, _total = ctx.store.list_jobs(state="succeeded", cell=ctx.cell.name, limit=5000)
+    items = []
+    for job in jobs:
+        if job["plan"].get("kind") != "check":
+            continue
+        stored = ctx.store.result(job["id"])
+        doc = (stored or {}).get("report", {}).get("check")
+        if doc is None:
+            continue
+        pos = doc["summary"]["position_mm"]
+        items.append(
+            CheckOut(
+                job_id=job["id"],
+                cell=job["cell"],
+                model_id=job["model_id"],
+                checked_at=doc.get("checked_at"),
+                verdict=doc["verdict"],
+                threshold_mm=doc["threshold_mm"],
+                max_error_mm=pos["max"],
+                rms_error_mm=pos["rms"],
+                check=doc,
+            )
+        )
+        if len(items) >= limit:
+            break
+    return CheckPage(items=items)
 
 
 @router.get("/audit", response_model=AuditPage)
