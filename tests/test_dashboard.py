@@ -388,3 +388,31 @@ def test_offline_fit_and_calibration(browser, server):
     assert 'expected "arcpose.sweeps/1"' in page.inner_text("#offline-messages")
     assert not page.js_errors, page.js_errors
     page.context.close()
+
+
+def test_cell_page_plots_the_drift_check_history(browser, server, job):
+    """A drift check queued through the API against the job's model shows on the Cell page as a
+    trend chart of the worst pose error against the threshold."""
+    model_id = _api(server, f"/v1/jobs/{job}", READ)["model_id"]
+    body = {
+        "robot": "ha06",
+        "kind": "check",
+        "model_id": model_id,
+        "settle_s": 0,
+        "configurations": {"planned": {"count": 4}},
+    }
+    r = httpx.post(f"{server}/v1/jobs", json=body, headers={"Authorization": f"Bearer {OPERATE}"}, timeout=10)
+    assert r.status_code == 202, r.text
+    check_id = r.json()["id"]
+    deadline = time.monotonic() + 60
+    while _api(server, f"/v1/jobs/{check_id}", READ)["state"] not in ("succeeded", "failed"):
+        assert time.monotonic() < deadline, "the check never finished"
+        time.sleep(0.2)
+    assert _api(server, f"/v1/jobs/{check_id}", READ)["state"] == "succeeded"
+    page = _page(browser, server, READ)
+    page.goto(server + "/#/cell")
+    page.wait_for_selector(".checks .check-chart .main-svg", timeout=TIMEOUT_MS)
+    assert page.locator(".checks .badge").first.inner_text().strip() in ("still-good", "recalibrate")
+    assert int(page.get_attribute(".checks .check-chart", "data-points")) >= 2
+    assert not page.js_errors, page.js_errors
+    page.context.close()

@@ -2,6 +2,7 @@
 
 import { api } from "./api.js";
 import { liveJobCard } from "./live.js";
+import { linesChart } from "./charts.js";
 import { badge, clear, h, num, problemBox, table } from "./ui.js";
 
 export async function render(root, { scopes }) {
@@ -9,7 +10,36 @@ export async function render(root, { scopes }) {
   const jobSlot = h("div.job-slot");
   const model = h("section.card.model");
   const err = h("div");
-  root.append(h("h1", "Cell ", h("span.cell-name")), err, devices, jobSlot, model);
+  const checks = h("section.card.checks");
+  root.append(h("h1", "Cell ", h("span.cell-name")), err, devices, jobSlot, checks, model);
+  let checksShown = -1;
+
+  // The drift-check history of this cell (GET /v1/checks): worst pose error against the threshold.
+  const showChecks = async () => {
+    const page = await api("/v1/checks?limit=100");
+    if (page.items.length === checksShown) return;
+    checksShown = page.items.length;
+    const items = page.items.slice().reverse();
+    if (!items.length) {
+      clear(checks, h("h2", "Drift checks"), h("p", "No drift check yet. Queue one as a job of kind \"check\" with a stored model_id, or run arcpose check."));
+      return;
+    }
+    const last = items[items.length - 1];
+    const chart = h("div.check-chart");
+    clear(checks, h("div.card-head", h("h2", "Drift checks"), badge(last.verdict)),
+      h("p", `${items.length} checks; the latest worst pose error ${num(last.max_error_mm * 1000, 1)} um against ${num(last.threshold_mm * 1000, 0)} um`),
+      chart);
+    linesChart(chart, {
+      title: "worst pose error per drift check",
+      ids: items.map((c) => (c.checked_at || c.job_id).slice(0, 16)),
+      series: [
+        { name: "worst error", y: items.map((c) => c.max_error_mm), color: "#1f77b4" },
+        { name: "threshold", y: items.map((c) => c.threshold_mm), color: "#d62728" },
+      ],
+      yTitle: "mm",
+      zeroLine: false,
+    });
+  };
   let card = null;
   let shownJob = null;
   let modelShown = false;
@@ -40,6 +70,7 @@ export async function render(root, { scopes }) {
         modelShown = true;
         clear(model, h("h2", `Robot model ${cell.model.name}`), limitsTable(cell.model));
       }
+      await showChecks();
       if (cell.current_job) {
         showJob(cell.current_job, "Current job");
       } else if (!card || !shownJob) {
