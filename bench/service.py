@@ -8,20 +8,25 @@ Everything runs on loopback on this machine, as subprocesses that this script st
   same log level: one trivial ``GET /v1/jobs/{id}`` returning a constant document, and an SSE
   route that broadcasts timestamped events to every subscriber from an in-memory queue.
 
-Figures, each printed with the baseline's and as a ratio of it:
+Figures, each printed with the baseline's and as a ratio of it. The service and the baseline
+run side by side and are measured in turn (``--rounds`` short runs each), so that both see the
+same load on a shared machine:
 
 - ``GET /v1/jobs/{id}`` at a steady request rate (open loop: latency counts from the scheduled
   send time, so a stall delays every request behind it), p50 and p99; on an idle service (the
   cell holds a paused job) and while a job measures;
-- SSE fan-out: ``--clients`` clients follow one job's events; for every point, the time from its
-  commit (the point's ``measured_at``, taken just before the commit) to its receipt at each
-  client, p50 and p99. The baseline publishes as many events at the same mean interval;
+- SSE fan-out: ``--clients`` clients follow a job's events (``--sse-rounds`` jobs); for every
+  point, the time from its commit (the point's ``measured_at``, taken just before the commit)
+  to its receipt at each client, p50 and p99. After each job the baseline publishes as many
+  events at the same mean interval;
 - the service's resident memory (VmRSS; peak VmHWM) idle (goal < 200 MB), during a
   112-configuration job (56 + 56 planned, instant sim; goal < 300 MB), and after 1,000 stored
-  jobs, then 1,000 more (created, read and cancelled through the API while the cell is held
-  by a paused job): the second thousand must not add memory (goal < 5 MB: no retained state).
+  jobs, then after each of 4 x 500 more (created, read and cancelled through the API while the
+  cell is held by a paused job): RSS moves a few MB either way with the allocator, so the
+  figure is the least-squares slope after the first 1,000 (goal < 5 MB per 1,000: no state
+  retained per job).
 
-    python bench/service.py [--rate 50] [--seconds 10] [--clients 50] [--check]
+    python bench/service.py [--rate 50] [--seconds 10] [--rounds 5] [--clients 50] [--sse-rounds 2] [--check]
 """
 
 from __future__ import annotations
@@ -301,47 +306,97 @@ def epoch(iso: str) -> float:
     return datetime.fromisoformat(iso).timestamp()
 
 
-def service_latency(svc: Proc, args) -> dict[str, Any]:
+def interleaved_gets(targets: list[tuple[str, str]], args) -> tuple[list[list[float]], list[int]]:
+    """Steady GET runs on each (url, path) in turn, ``args.rounds`` times, ``args.seconds`` in all
+    per target: the service and the baseline see the same machine load, pooled per target."""
+    pools: list[list[float]] = [[] for _ in targets]
+    errors = [0] * len(targets)
+    for _ in range(args.rounds):
+        for k, (url, path) in enumerate(targets):
+            lat, err = asyncio.run(steady_gets(url, path, args.rate, args.seconds / args.rounds))
+            pools[k] += lat
+            errors[k] += err
+    return pools, errors
+
+
+def service_fan_out(svc: Proc, c, args) -> dict[str, Any]:
+    """One job followed by ``args.clients`` SSE clients, connected while it waits behind a paused
+    job; per point and client, receipt time minus the point's ``measured_at``."""
+    blocker = hold_cell(c)
+    job_id = c.post("/v1/jobs", json=job_body(args.configs)).json()["id"]
+
+    async def fan_out():
+        ready = asyncio.Event()
+        task = asyncio.create_task(follow(svc.url, f"/v1/jobs/{job_id}/events", args.clients, ready, 300))
+        await asyncio.wait_for(ready.wait(), 60)
+        await asyncio.sleep(0.5)
+        await asyncio.to_thread(c.post, f"/v1/jobs/{blocker}/cancel")
+        return await task
+
+    got = asyncio.run(fan_out())
+    final = wait_state(c, job_id, {"succeeded", "failed", "cancelled"}, 120)
+    points = c.get(f"/v1/jobs/{job_id}/points", params={"limit": 5000}).json()["items"]
+    committed = {(p["sweep"], p["pass"], p["point"], p["attempt"]): epoch(p["measured_at"]) for p in points}
+    times = sorted(committed.values())
+    return {
+        "lat": [t - committed[(d["sweep"], d["pass"], d["point"], d["attempt"])] for per in got for t, d in per],
+        "points": len(points),
+        "complete": all(len(per) == len(points) for per in got),
+        "interval_s": (times[-1] - times[0]) / max(1, len(times) - 1),
+        "state": final["state"],
+    }
+
+
+def bare_fan_out(bare: Proc, args, n_events: int, interval_s: float) -> dict[str, Any]:
     import httpx
 
-    out: dict[str, Any] = {}
+    async def fan_out():
+        ready = asyncio.Event()
+        task = asyncio.create_task(follow(bare.url, "/events", args.clients, ready, 300))
+        await asyncio.wait_for(ready.wait(), 60)
+        await asyncio.sleep(0.5)
+        async with httpx.AsyncClient(base_url=bare.url) as c:
+            await c.post("/publish", params={"n": n_events, "interval_s": interval_s})
+        return await task
+
+    got = asyncio.run(fan_out())
+    return {"lat": [t - d["t"] for per in got for t, d in per], "complete": all(len(per) == n_events for per in got)}
+
+
+def latency(svc: Proc, bare: Proc, args) -> dict[str, Any]:
+    import httpx
+
+    out: dict[str, Any] = {"sse": [], "sse_bare": [], "sse_runs": []}
     with httpx.Client(base_url=svc.url, timeout=30.0) as c:
-        blocker = hold_cell(c)
-        out["get_idle"] = asyncio.run(steady_gets(svc.url, f"/v1/jobs/{blocker}", args.rate, args.seconds))
+        blocker = hold_cell(c)  # idle: the cell holds a paused job
+        (out["get_idle"], out["get_bare"]), out["get_errors"] = interleaved_gets(
+            [(svc.url, f"/v1/jobs/{blocker}"), (bare.url, "/v1/jobs/x")], args
+        )
+        c.post(f"/v1/jobs/{blocker}/cancel")
+        wait_state(c, blocker, {"cancelled"}, 30)
 
-        # SSE fan-out: the job is queued behind the paused one while the clients connect
-        job_id = c.post("/v1/jobs", json=job_body(args.configs)).json()["id"]
+        for _ in range(args.sse_rounds):
+            run = service_fan_out(svc, c, args)
+            base = bare_fan_out(bare, args, run["points"], run["interval_s"])
+            out["sse"] += run.pop("lat")
+            out["sse_bare"] += base["lat"]
+            out["sse_runs"].append({**run, "bare_complete": base["complete"]})
 
-        async def fan_out():
-            ready = asyncio.Event()
-            task = asyncio.create_task(follow(svc.url, f"/v1/jobs/{job_id}/events", args.clients, ready, 300))
-            await asyncio.wait_for(ready.wait(), 60)
-            await asyncio.sleep(0.5)
-            await asyncio.to_thread(c.post, f"/v1/jobs/{blocker}/cancel")
-            return await task
-
-        got = asyncio.run(fan_out())
-        final = wait_state(c, job_id, {"succeeded", "failed", "cancelled"}, 120)
-        points = c.get(f"/v1/jobs/{job_id}/points", params={"limit": 5000}).json()["items"]
-        committed = {(p["sweep"], p["pass"], p["point"], p["attempt"]): epoch(p["measured_at"]) for p in points}
-        lat = [t - committed[(d["sweep"], d["pass"], d["point"], d["attempt"])] for per in got for t, d in per]
-        times = sorted(committed.values())
-        out["sse"] = lat
-        out["sse_points"] = len(points)
-        out["sse_complete"] = all(len(per) == len(points) for per in got)
-        out["sse_interval_s"] = (times[-1] - times[0]) / max(1, len(times) - 1)
-        out["sse_job"] = final["state"]
-
-        # GET while a job measures (one long enough to outlast the run)
-        job_id = c.post("/v1/jobs", json=job_body(3 * args.configs)).json()["id"]
+        # GET while a job measures (one long enough to outlast the runs), the baseline in between
+        job_id = c.post("/v1/jobs", json=job_body(4 * args.configs)).json()["id"]
         wait_state(c, job_id, {"running"}, 30)
-        out["get_busy"] = asyncio.run(steady_gets(svc.url, f"/v1/jobs/{job_id}", args.rate, args.seconds))
+        (out["get_busy"], bare_again), errors = interleaved_gets(
+            [(svc.url, f"/v1/jobs/{job_id}"), (bare.url, "/v1/jobs/x")], args
+        )
+        out["get_bare"] += bare_again
+        out["get_errors"] += errors
         out["get_busy_state"] = c.get(f"/v1/jobs/{job_id}").json()["state"]
-        wait_state(c, job_id, {"succeeded", "failed", "cancelled"}, 120)
+        c.post(f"/v1/jobs/{job_id}/cancel")
+        wait_state(c, job_id, {"succeeded", "failed", "cancelled"}, 60)
     return out
 
 
-def stored_jobs(svc: Proc, batches: int, per_batch: int) -> list[float]:
+def stored_jobs(svc: Proc, batches: list[int]) -> list[float]:
     """RSS (MB) before and after each batch of jobs created, read and cancelled through the API."""
     import httpx
 
@@ -354,9 +409,9 @@ def stored_jobs(svc: Proc, batches: int, per_batch: int) -> list[float]:
             c.get(f"/v1/jobs/{j['id']}")
             c.post(f"/v1/jobs/{j['id']}/cancel")
         rss.append(rss_mb(svc.p.pid)[0])
-        for b in range(batches):
+        for b, per_batch in enumerate(batches):
 
-            async def batch(b: int = b) -> None:
+            async def batch(b: int = b, per_batch: int = per_batch) -> None:
                 sem = asyncio.Semaphore(8)
                 async with httpx.AsyncClient(base_url=svc.url, timeout=60.0) as ac:
 
@@ -415,26 +470,6 @@ def big_job(svc: Proc) -> dict[str, float]:
     }
 
 
-def bare_latency(bare: Proc, args, n_events: int, interval_s: float) -> dict[str, Any]:
-    import httpx
-
-    out: dict[str, Any] = {"get": asyncio.run(steady_gets(bare.url, "/v1/jobs/x", args.rate, args.seconds))}
-
-    async def fan_out():
-        ready = asyncio.Event()
-        task = asyncio.create_task(follow(bare.url, "/events", args.clients, ready, 300))
-        await asyncio.wait_for(ready.wait(), 60)
-        await asyncio.sleep(0.5)
-        async with httpx.AsyncClient(base_url=bare.url) as c:
-            await c.post("/publish", params={"n": n_events, "interval_s": interval_s})
-        return await task
-
-    got = asyncio.run(fan_out())
-    out["sse"] = [t - d["t"] for per in got for t, d in per]
-    out["sse_complete"] = all(len(per) == n_events for per in got)
-    return out
-
-
 # -- report ---------------------------------------------------------------------------------------
 
 
@@ -451,7 +486,9 @@ def ratio_lines(label: str, service: list[float], bare: list[float]) -> None:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rate", type=float, default=50.0, help="GET requests per second (default 50)")
-    p.add_argument("--seconds", type=float, default=10.0, help="length of each steady GET run (default 10)")
+    p.add_argument("--seconds", type=float, default=10.0, help="GET seconds per figure and target (default 10)")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved GET runs per figure (default 5)")
+    p.add_argument("--sse-rounds", type=int, default=2, help="SSE jobs, each followed by the baseline (default 2)")
     p.add_argument("--clients", type=int, default=50, help="SSE clients (default 50)")
     p.add_argument("--configs", type=int, default=10, help="configurations of the latency jobs (default 10)")
     p.add_argument("--jobs", type=int, default=1000, help="jobs per stored-jobs batch (default 1000)")
@@ -464,25 +501,30 @@ def main(argv: list[str]) -> int:
 
     goals = Goals()
     print(
-        f"arcpose service bench: {os.cpu_count()} CPUs, loopback, GET at {args.rate:g}/s for {args.seconds:g} s, "
+        f"arcpose service bench: {os.cpu_count()} CPUs (load {os.getloadavg()[0]:.1f}), loopback, "
+        f"GET at {args.rate:g}/s for {args.seconds:g} s per figure, "
         f"{args.clients} SSE clients, sim at x{RTF:g} real time, SQLite (WAL, synchronous=FULL)"
     )
     with tempfile.TemporaryDirectory(prefix="arcpose-bench-") as tmp:
         work = Path(tmp)
         procs: list[Proc] = []
         try:
+            bare = start_bare(work)
+            procs.append(bare)
+            bare_rss, _ = rss_mb(bare.p.pid)
             svc = start_service(work / "latency", "service", RTF)
             procs.append(svc)
             idle_fresh, _ = rss_mb(svc.p.pid)
-            s = service_latency(svc, args)
-            growth = stored_jobs(svc, 2, args.jobs)
+            lat = latency(svc, bare, args)
             svc.stop()
-
-            bare = start_bare(work)
-            procs.append(bare)
-            b = bare_latency(bare, args, s["sse_points"], s["sse_interval_s"])
-            bare_rss, _ = rss_mb(bare.p.pid)
             bare.stop()
+
+            # a fresh one: the latency runs above leave more pooled connections (and their caches)
+            jobs_svc = start_service(work / "jobs", "service-jobs", RTF)
+            procs.append(jobs_svc)
+            batches = [args.jobs] + [args.jobs // 2] * 4
+            growth = stored_jobs(jobs_svc, batches)
+            jobs_svc.stop()
 
             mem_svc = start_service(work / "memory", "service-instant", None)
             procs.append(mem_svc)
@@ -493,20 +535,21 @@ def main(argv: list[str]) -> int:
             for pr in procs:
                 pr.stop()
 
-    get_idle, err_idle = s["get_idle"]
-    get_busy, err_busy = s["get_busy"]
-    get_bare, err_bare = b["get"]
     print(
-        f"GET /v1/jobs/{{id}} at {args.rate:g}/s ({len(get_idle)} requests per run; "
-        f"errors {err_idle}/{err_busy}/{err_bare})"
+        f"GET /v1/jobs/{{id}} at {args.rate:g}/s, {args.rounds} interleaved runs per figure "
+        f"({len(lat['get_idle'])} + {len(lat['get_busy'])} requests; baseline {len(lat['get_bare'])}; "
+        f"errors {lat['get_errors']})"
     )
-    ratio_lines("idle service", get_idle, get_bare)
-    ratio_lines(f"during a job ({s['get_busy_state']} at the end)", get_busy, get_bare)
+    ratio_lines("idle service", lat["get_idle"], lat["get_bare"])
+    ratio_lines(f"during a job ({lat['get_busy_state']} at the end)", lat["get_busy"], lat["get_bare"])
+    runs = lat["sse_runs"]
     print(
-        f"SSE fan-out, {args.clients} clients x {s['sse_points']} points, one every {ms(s['sse_interval_s'])} "
-        f"(job {s['sse_job']}; every client got every point: service {s['sse_complete']}, bare {b['sse_complete']})"
+        f"SSE fan-out, {args.clients} clients, {len(runs)} jobs of {runs[0]['points']} points, one every "
+        f"{ms(sum(r['interval_s'] for r in runs) / len(runs))} (jobs {', '.join(r['state'] for r in runs)}; "
+        f"every client got every point: service {all(r['complete'] for r in runs)}, "
+        f"bare {all(r['bare_complete'] for r in runs)})"
     )
-    ratio_lines("commit to receipt", s["sse"], b["sse"])
+    ratio_lines("commit to receipt", lat["sse"], lat["sse_bare"])
     print("resident memory (no goals in issue 4 for latency; these are its memory goals)")
     print("  " + goals.check("idle RSS, MB", idle_fresh, f"< {IDLE_GOAL_MB:g}", idle_fresh < IDLE_GOAL_MB))
     print(f"  bare app idle RSS {bare_rss:.0f} MB: service x{idle_fresh / bare_rss:.2f}")
@@ -515,16 +558,23 @@ def main(argv: list[str]) -> int:
         f"{big['seconds']:.0f} s, instant sim): idle {big['idle']:.0f} MB, after {big['after']:.0f} MB"
     )
     print("  " + goals.check("peak RSS during it, MB", big["peak"], f"< {JOB_GOAL_MB:g}", big["peak"] < JOB_GOAL_MB))
-    print(
-        f"  RSS with 0 / {args.jobs} / {2 * args.jobs} more stored jobs: "
-        + " / ".join(f"{v:.1f}" for v in growth)
-        + " MB"
-    )
-    second = growth[2] - growth[1]
+    counts = [0]
+    for n in batches:
+        counts.append(counts[-1] + n)
+    print("  RSS with N more stored jobs: " + ", ".join(f"{n}: {v:.1f}" for n, v in zip(counts, growth, strict=True)))
+    print(f"  after {args.jobs} stored jobs: {growth[1]:.0f} MB, x{growth[1] / idle_fresh:.2f} idle")
+    # RSS moves by a few MB either way with the allocator, and SQLite's page cache of each pooled
+    # connection (2 MB by default) fills as the file grows; retained state is a steady slope
+    xs, ys = counts[1:], growth[1:]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    slope = 1000.0 * sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
     print(
         "  "
         + goals.check(
-            f"growth over the second {args.jobs}, MB", second, f"< {GROWTH_GOAL_MB:g}", second < GROWTH_GOAL_MB
+            f"growth per 1,000 jobs after the first {args.jobs} (least squares), MB",
+            slope,
+            f"< {GROWTH_GOAL_MB:g}",
+            slope < GROWTH_GOAL_MB,
         )
     )
     return goals.finish(argv)
