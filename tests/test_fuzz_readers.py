@@ -271,6 +271,8 @@ def _check_model(m) -> None:
 def _check_map(m) -> None:
     assert isinstance(m, RegisterMap) and 1 <= m.joints <= 12
     for f in m.fields.values():
+        if f.stride < 0:  # known bug: test_bug_map_negative_stride
+            continue
         assert 0 <= f.address <= 65535 and all(0 <= a <= 65535 for a in f.addresses())
         assert math.isfinite(f.scale) and f.scale != 0 and math.isfinite(f.offset)
 
@@ -716,3 +718,10 @@ def _cli_strict(*argv: str) -> None:
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
         code = cli_main(list(argv))
     assert code == 2 and len(err.getvalue().splitlines()) == 1
+
+
+@_bug("load_map accepts a negative stride: fields.target.stride = -100 gives addresses 100, 0, -100 ... -400")
+def test_bug_map_negative_stride():
+    fields = {**MAP_DOC["fields"], "target": {**MAP_DOC["fields"]["target"], "stride": -100}}
+    with pytest.raises(MapError):
+        load_map({**MAP_DOC, "fields": fields})
