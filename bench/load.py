@@ -1,0 +1,360 @@
+"""Load: mixed GET traffic and SSE subscribers against a real server while a sim job measures;
+and two instances claiming 200 queued jobs of 4 cells on one PostgreSQL.
+
+Part 1 (loopback only; the server is an ``arcpose serve`` subprocess on the sim cell, SQLite in a
+temporary folder, sim real-time factor ``--rtf``, settle 0.05 s):
+
+- unloaded: a job runs alone for ``min(--seconds, 20)`` s; its time per point (the mean interval
+  of consecutive points' ``measured_at``, moves between sweeps included) is the baseline;
+- loaded: a long job runs while ``--clients`` clients send ``--rate`` requests/s in all (open
+  loop: each client keeps its own schedule, a latency counts from the scheduled send time) of
+  mixed GETs (job, job list, points page, poses, cell, health, robots), and ``--sse`` clients
+  follow the job's event stream, for ``--seconds`` s. Figures: requests, errors (a non-200 or a
+  transport error; an SSE stream that ends early), p50/p99/max latency, SSE events received,
+  and the job's time per point over the load window as a ratio of the unloaded one (goal: within
+  10 %).
+
+Part 2 (PostgreSQL; skipped with ``--no-pg``): 200 queued jobs round robin over 4 cells, two
+claimer processes (each its own Store, as two service instances) race ``claim_next`` over the
+cells until none is queued (the claimer of ``tests/test_store.py``). Figures: claims per
+process, double claims, lost jobs (goal: 0 and 0).
+
+    python bench/load.py [--seconds 60] [--rate 200] [--clients 20] [--sse 50] [--no-pg] [--check]
+
+Everything stops by itself: the server is killed at the end, the claimers exit when no job is
+queued.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import _common  # noqa: F401  (sets sys.path: the package and tests/)
+import httpx
+from _common import ROOT
+from crash import PgDatabase, make_server
+from test_durability import _body, _configs
+
+RTF = 20.0
+POINTS = 6
+TIMING_GOAL = 0.10
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    s = sorted(values)
+    return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
+
+
+def _t(p: dict[str, Any]) -> float:
+    return datetime.fromisoformat(p["measured_at"]).timestamp()
+
+
+def per_point_s(points: list[dict[str, Any]], since: float | None = None, until: float | None = None) -> dict:
+    """Mean interval between consecutive points (moves between sweeps included), and the median
+    within a sweep, over the points measured in ``[since, until]`` (epoch s)."""
+    ts = sorted(_t(p) for p in points if (since is None or _t(p) >= since) and (until is None or _t(p) <= until))
+    if len(ts) < 2:
+        raise AssertionError(f"only {len(ts)} points in the window")
+    by_sweep: dict[tuple, list[float]] = {}
+    for p in points:
+        if (since is None or _t(p) >= since) and (until is None or _t(p) <= until):
+            by_sweep.setdefault((p["sweep"], p["pass"]), []).append(_t(p))
+    within = [b - a for v in by_sweep.values() for a, b in zip(sorted(v), sorted(v)[1:], strict=False)]
+    return {"n": len(ts), "mean_s": (ts[-1] - ts[0]) / (len(ts) - 1), "in_sweep_median_s": statistics.median(within)}
+
+
+def _points(c: httpx.Client, job_id: str) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    while True:
+        page = c.get(f"/v1/jobs/{job_id}/points", params={"limit": 5000, "offset": len(out)}).json()
+        out += page["items"]
+        if len(out) >= page["total"] or not page["items"]:
+            return out
+
+
+def _start_job(c: httpx.Client, configs: int) -> str:
+    r = c.post("/v1/jobs", json=_body(_configs(configs)))
+    r.raise_for_status()
+    job_id = r.json()["id"]
+    deadline = time.monotonic() + 60
+    while c.get(f"/v1/jobs/{job_id}/points", params={"limit": 1}).json()["total"] < 2:
+        if time.monotonic() > deadline:
+            raise AssertionError("the job measured nothing in 60 s")
+        time.sleep(0.05)
+    return job_id
+
+
+def _cancel(c: httpx.Client, job_id: str) -> None:
+    c.post(f"/v1/jobs/{job_id}/cancel")
+    deadline = time.monotonic() + 30
+    while c.get(f"/v1/jobs/{job_id}").json()["state"] not in ("cancelled", "succeeded", "failed", "interrupted"):
+        if time.monotonic() > deadline:
+            raise AssertionError("the job did not end after cancel")
+        time.sleep(0.05)
+
+
+# -- the load ---------------------------------------------------------------------------------------
+
+
+async def _client(base: str, paths: list[str], rate: float, seconds: float, offset: float, out: dict) -> None:
+    interval = 1.0 / rate
+    limits = httpx.Limits(max_connections=4, max_keepalive_connections=4)
+    async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=limits) as c:
+        t0 = time.perf_counter() + offset
+        k = 0
+        pending: set[asyncio.Task] = set()
+
+        async def one(path: str, scheduled: float) -> None:
+            try:
+                r = await c.get(path)
+                ok = r.status_code == 200
+                if not ok:
+                    out["errors"].append(f"{path}: {r.status_code}")
+            except httpx.HTTPError as exc:
+                out["errors"].append(f"{path}: {type(exc).__name__}: {exc}")
+                return
+            out["latency"].append(time.perf_counter() - scheduled)
+
+        while True:
+            scheduled = t0 + k * interval
+            if scheduled - (t0 - offset) > seconds:
+                break
+            delay = scheduled - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            task = asyncio.create_task(one(paths[k % len(paths)], scheduled))
+            pending.add(task)
+            task.add_done_callback(pending.discard)
+            out["sent"] += 1
+            k += 1
+        if pending:
+            await asyncio.gather(*pending)
+
+
+async def _subscriber(base: str, job_id: str, stop: asyncio.Event, out: dict) -> None:
+    try:
+        async with httpx.AsyncClient(base_url=base, timeout=httpx.Timeout(30.0, connect=5.0)) as c:
+            async with c.stream("GET", f"/v1/jobs/{job_id}/events") as resp:
+                if resp.status_code != 200:
+                    out["sse_errors"].append(f"status {resp.status_code}")
+                    return
+                out["sse_connected"] += 1
+                async for line in resp.aiter_lines():
+                    if line.startswith("event: "):
+                        out["sse_events"] += 1
+                    if stop.is_set():
+                        return
+        if not stop.is_set():
+            out["sse_errors"].append("the stream ended before the load did")
+    except httpx.HTTPError as exc:
+        if not stop.is_set():
+            out["sse_errors"].append(f"{type(exc).__name__}: {exc}")
+
+
+async def _load(base: str, job_id: str, rate: float, clients: int, sse: int, seconds: float) -> dict:
+    out: dict[str, Any] = {
+        "sent": 0,
+        "latency": [],
+        "errors": [],
+        "sse_events": 0,
+        "sse_connected": 0,
+        "sse_errors": [],
+    }
+    paths = [
+        f"/v1/jobs/{job_id}",
+        "/v1/jobs?limit=20",
+        f"/v1/jobs/{job_id}/points?limit=50",
+        "/v1/cell",
+        f"/v1/jobs/{job_id}/poses",
+        "/v1/health",
+        "/v1/robots",
+    ]
+    stop = asyncio.Event()
+    subs = [asyncio.create_task(_subscriber(base, job_id, stop, out)) for _ in range(sse)]
+    await asyncio.sleep(0.5)  # subscribers connect first
+    per = rate / clients
+    t_start = time.time()
+    await asyncio.gather(
+        *(
+            _client(base, paths[k % len(paths) :] + paths[: k % len(paths)], per, seconds, k / rate, out)
+            for k in range(clients)
+        )
+    )
+    t_end = time.time()
+    stop.set()
+    await asyncio.sleep(0.3)
+    for t in subs:
+        t.cancel()
+    await asyncio.gather(*subs, return_exceptions=True)
+    out["window"] = (t_start, t_end)
+    return out
+
+
+def part_load(tmp: Path, seconds: float, rate: float, clients: int, sse: int, rtf: float) -> dict[str, Any]:
+    srv = make_server(tmp / "server", f"sqlite:///{tmp / 'load.sqlite'}", rtf, probe=False)
+    srv.start()
+    try:
+        with srv.client() as c:
+            # unloaded
+            base_s = min(seconds, 20.0)
+            job = _start_job(c, max(10, math.ceil(base_s / (POINTS * 0.08)) + 4))
+            t0 = time.time()
+            time.sleep(base_s)
+            _cancel(c, job)
+            unloaded = per_point_s(_points(c, job), since=t0, until=t0 + base_s)
+            # loaded: a job long enough to outlast the load
+            need = math.ceil((seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
+            job = _start_job(c, min(2000, need))
+        out = asyncio.run(_load(srv.url, job, rate, clients, sse, seconds))
+        with srv.client() as c:
+            state = c.get(f"/v1/jobs/{job}").json()["state"]
+            _cancel(c, job)
+            loaded = per_point_s(_points(c, job), *out["window"])
+        lat = out["latency"]
+        return {
+            "seconds": out["window"][1] - out["window"][0],
+            "requests": out["sent"],
+            "answered": len(lat),
+            "rate": len(lat) / (out["window"][1] - out["window"][0]),
+            "errors": len(out["errors"]),
+            "error_examples": out["errors"][:5],
+            "p50_ms": 1000 * _pct(lat, 0.50),
+            "p99_ms": 1000 * _pct(lat, 0.99),
+            "max_ms": 1000 * max(lat) if lat else math.nan,
+            "sse_connected": out["sse_connected"],
+            "sse_events": out["sse_events"],
+            "sse_errors": len(out["sse_errors"]),
+            "sse_error_examples": out["sse_errors"][:5],
+            "job_state_during_load": state,
+            "unloaded_per_point_s": unloaded["mean_s"],
+            "loaded_per_point_s": loaded["mean_s"],
+            "unloaded_in_sweep_s": unloaded["in_sweep_median_s"],
+            "loaded_in_sweep_s": loaded["in_sweep_median_s"],
+            "timing_ratio": loaded["mean_s"] / unloaded["mean_s"],
+            "points_loaded": loaded["n"],
+        }
+    finally:
+        srv.stop()
+
+
+# -- two instances on one PostgreSQL ----------------------------------------------------------------
+
+
+def part_claims(url: str, n: int = 200, processes: int = 2) -> dict[str, Any]:
+    from test_store import _CLAIMER, CELLS, _queue
+
+    from service.store import Store
+
+    store = Store(url)
+    try:
+        _queue(store, n, CELLS)
+        t0 = time.monotonic()
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", _CLAIMER, url, ",".join(CELLS), str(k)],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for k in range(processes)
+        ]
+        claims: list[tuple] = []
+        per: dict[str, int] = {}
+        failures = []
+        for k, p in enumerate(procs):
+            out, err = p.communicate(timeout=300)
+            if p.returncode != 0:
+                failures.append(err[-500:])
+            rows = [json.loads(line) for line in out.splitlines()]
+            per[f"instance{k}"] = len(rows)
+            claims += rows
+        ids = [c[0] for c in claims]
+        queued = store.list_jobs(state="queued", limit=1)[1]
+        succeeded = store.list_jobs(state="succeeded", limit=1)[1]
+        # one active job per cell at a time, by the claimers' own clocks (one machine: monotonic)
+        overlaps = 0
+        by_cell: dict[str, list[tuple[float, float]]] = {}
+        for _, cell, t_claimed, t_finishing in claims:
+            by_cell.setdefault(cell, []).append((t_claimed, t_finishing))
+        for spans in by_cell.values():
+            spans.sort()
+            overlaps += sum(1 for (_, end), (begin, _) in zip(spans, spans[1:], strict=False) if end > begin)
+        return {
+            "jobs": n,
+            "cells": len(CELLS),
+            "instances": processes,
+            "claims": per,
+            "double_claims": len(ids) - len(set(ids)),
+            "lost": n - len(set(ids)),
+            "still_queued": queued,
+            "succeeded": succeeded,
+            "cell_overlaps": overlaps,
+            "seconds": time.monotonic() - t0,
+            "failures": failures,
+        }
+    finally:
+        store.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=200.0, help="requests/s in all")
+    ap.add_argument("--clients", type=int, default=20)
+    ap.add_argument("--sse", type=int, default=50, help="SSE subscribers")
+    ap.add_argument("--rtf", type=float, default=RTF, help="sim real-time factor")
+    ap.add_argument("--no-pg", action="store_true", help="leave out the two-instance PostgreSQL part")
+    ap.add_argument("--check", action="store_true", help="exit 1 when a goal is missed")
+    args = ap.parse_args(argv)
+    ok = True
+    results: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="arcpose-load-") as tmp:
+        f = results["load"] = part_load(Path(tmp), args.seconds, args.rate, args.clients, args.sse, args.rtf)
+    print(
+        f"load: {f['requests']} GETs in {f['seconds']:.1f} s ({f['rate']:.0f}/s answered) from {args.clients} clients, "
+        f"{f['errors']} errors; latency p50 {f['p50_ms']:.1f} ms, p99 {f['p99_ms']:.1f} ms, max {f['max_ms']:.0f} ms"
+    )
+    print(
+        f"      {f['sse_connected']}/{args.sse} SSE subscribers, {f['sse_events']} events received, "
+        f"{f['sse_errors']} stream errors"
+    )
+    print(
+        f"      job time per point: {1000 * f['unloaded_per_point_s']:.1f} ms unloaded, "
+        f"{1000 * f['loaded_per_point_s']:.1f} ms loaded (x{f['timing_ratio']:.3f}; within a sweep "
+        f"{1000 * f['unloaded_in_sweep_s']:.1f} -> {1000 * f['loaded_in_sweep_s']:.1f} ms), "
+        f"{f['points_loaded']} points under load"
+    )
+    good = f["errors"] == 0 and f["sse_errors"] == 0 and abs(f["timing_ratio"] - 1) <= TIMING_GOAL
+    print(f"      goal: 0 errors, job timing within {TIMING_GOAL:.0%}: {'met' if good else 'MISSED'}")
+    ok &= good
+    if not args.no_pg:
+        with PgDatabase() as pg:
+            g = results["claims"] = part_claims(pg.schema_url())
+        print(
+            f"claims: {g['jobs']} queued jobs over {g['cells']} cells, {g['instances']} instances on one PostgreSQL: "
+            f"claims {g['claims']}, {g['double_claims']} double claims, {g['lost']} lost, "
+            f"{g['cell_overlaps']} overlaps in a cell, {g['still_queued']} still queued ({g['seconds']:.1f} s)"
+        )
+        good = g["double_claims"] == 0 and g["lost"] == 0 and g["cell_overlaps"] == 0 and not g["failures"]
+        print(f"      goal: 0 double claims, 0 lost: {'met' if good else 'MISSED'}")
+        ok &= good
+    print(json.dumps(results, default=str))
+    return 1 if (args.check and not ok) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
