@@ -235,14 +235,14 @@ class FaultProxy:
             step = min(step, max(1, int(d.bandwidth_bps * 0.02)))  # pieces of about 20 ms
         for i in range(0, len(data), step):
             piece = data[i : i + step]
+            if d.bandwidth_bps:
+                await asyncio.sleep(len(piece) / d.bandwidth_bps)  # the piece's time on the wire
+            elif d.slice_bytes and i:
+                await asyncio.sleep(d.slice_gap_s)
             writer.write(piece)
             await writer.drain()
             d.passed += len(piece)
             d.forwarded_total += len(piece)
-            if d.bandwidth_bps:
-                await asyncio.sleep(len(piece) / d.bandwidth_bps)
-            elif d.slice_bytes:
-                await asyncio.sleep(d.slice_gap_s)
 
     async def _cut(self, d: Direction, c: _Conn) -> None:
         d.cuts += 1

@@ -41,6 +41,19 @@ FAST = TransportSettings(connect_attempts=2, backoff_initial_s=0.01, connect_tim
 FIGURES: list[tuple[str, str, float, float, str]] = []  # driver, fault, elapsed, timeout, outcome
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _summary():
+    """With ``-s``: the worst time-to-error against the timeout, per driver."""
+    yield
+    worst: dict[str, tuple[float, float, str]] = {}
+    for driver, fault, elapsed, timeout_s, outcome in FIGURES:
+        if outcome != "ok" and (driver not in worst or elapsed - timeout_s > worst[driver][0] - worst[driver][1]):
+            worst[driver] = (elapsed, timeout_s, fault)
+    print(f"\nFAULTS: {len(FIGURES)} injected; errors {sum(f[-1] != 'ok' for f in FIGURES)}")
+    for driver, (elapsed, timeout_s, fault) in sorted(worst.items()):
+        print(f"WORST {driver}: {elapsed:.3f} s to the typed error ({fault}), timeout {timeout_s} s")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -61,7 +74,9 @@ def run_checked(make_coro, limit_s: float = 20.0):
             result = await make_coro()
         me = asyncio.current_task()
         deadline = time.monotonic() + 1.0
-        while (left := {t for t in asyncio.all_tasks() if t is not me and not t.done()}) and time.monotonic() < deadline:
+        while (
+            left := {t for t in asyncio.all_tasks() if t is not me and not t.done()}
+        ) and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
         assert not left, f"tasks left behind: {left}"
         return result
@@ -324,9 +339,7 @@ async def wired(api, seed: int = 11):
     try:
         async with api(**settings) as (app, client):
             ns = type("Wired", (), {})()
-            ns.__dict__.update(
-                cell=cell, robot_emu=robot_emu, tracker_emu=tracker_emu, rproxy=rproxy, tproxy=tproxy
-            )
+            ns.__dict__.update(cell=cell, robot_emu=robot_emu, tracker_emu=tracker_emu, rproxy=rproxy, tproxy=tproxy)
             ns.app, ns.client = app, client
             yield ns
     finally:
@@ -384,7 +397,7 @@ async def test_job_goes_on_after_a_beam_break_and_a_truncated_tracker_reply_stor
         w.tproxy.down.set(cut_after=16 + 40, cut="close", cut_times=1)  # the next result, cut mid-packet
         await _until(lambda: w.tproxy.down.cuts >= 1, what="the truncation")
         job = await wait_for(w.client, job_id, timeout_s=60, headers=bearer(READ))
-        assert job["state"] == "succeeded", job
+        assert job["state"] == "succeeded", (job["state"], job.get("reason"), job.get("error"))
         points = await _points(w, job_id)
         breaks = _events(w, job_id, "beam_break")
     assert measured_before > 0
@@ -427,7 +440,7 @@ async def test_a_garbled_tracker_reply_is_measured_again_and_the_job_goes_on(api
     async with wired(api) as w:
         job, points, events, n = await _garble_a_reply(w)
     _no_duplicates(points)
-    assert job["state"] == "succeeded", job
+    assert job["state"] == "succeeded", (job["state"], job.get("reason"), job.get("error"))
 
 
 async def _protective_stop(w) -> tuple[str, int]:
@@ -479,10 +492,11 @@ async def test_a_resumed_job_goes_on_after_the_protective_stop_is_reset(api):
         assert r.status_code == 200, r.text
         await asyncio.sleep(0.5)
         job = await wait_for(w.client, job_id, states=("paused", "succeeded", "failed"), headers=bearer(READ))
+        reason = _events(w, job_id, "state")[-1]["data"]["reason"]
         if job["state"] == "paused":
             await w.client.post(f"/v1/jobs/{job_id}/cancel", headers=bearer(OPERATE))
             await wait_for(w.client, job_id, headers=bearer(READ))
-    assert job["state"] == "succeeded", job
+    assert job["state"] == "succeeded", (job["state"], reason, w.robot_emu.get("fault"))
 
 
 @pytest.mark.anyio
@@ -508,7 +522,7 @@ async def test_link_lost_mid_move_leaves_the_robot_unverified_until_read_back(ap
         cell_read = (await w.client.get("/v1/cell", headers=bearer(READ))).json()
         await w.client.post(f"/v1/jobs/{second}/cancel", headers=bearer(OPERATE))
         await wait_for(w.client, second, headers=bearer(READ))
-    FIGURES.append(("service", "reset_mid_move", elapsed, 0.0, job["state"]))
+    FIGURES.append(("service", "reset_mid_move", elapsed, 1.0, job["state"]))  # request_timeout_s 1.0
     assert job["state"] == "failed" and "Disconnected" in str(job), job
     assert cell_down["robot"]["state"] == "disconnected", cell_down
     assert cell_back["robot"]["state"] == "unverified", cell_back
