@@ -23,7 +23,10 @@ def validate_limits(limits_deg: Sequence[Sequence[float]]) -> tuple[tuple[float,
     """Per-joint ``(min, max)`` limits as floats; ``ValueError`` if they are not finite with min < max."""
     out = []
     for j, pair in enumerate(limits_deg):
-        lo, hi = (float(x) for x in pair)
+        try:
+            lo, hi = (float(x) for x in pair)
+        except OverflowError:
+            raise ValueError(f"joint {j + 1} limits are out of range") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"joint {j + 1} limits [{lo}, {hi}] deg must be finite with min < max")
         out.append((lo, hi))

@@ -226,10 +226,14 @@ def builtin_model(name: str) -> RobotModel:
 def number(v: Any, where: str) -> float:
     """Validate one finite number."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputError(where, f"must be a number, got {v!r}")
-    if not math.isfinite(v):
-        raise InputError(where, f"must be finite, got {v}")
-    return float(v)
+        raise InputError(where, f"must be a number, got {v!r}"[:200])
+    try:
+        f = float(v)
+    except OverflowError:
+        raise InputError(where, "is out of range (too large for a float)") from None
+    if not math.isfinite(f):
+        raise InputError(where, f"must be finite, got {f}")
+    return f
 
 
 def _number(obj: dict[str, Any], key: str, where: str) -> float:
@@ -373,7 +377,7 @@ def _compliance_from_dict(d: Any, n: int) -> Compliance:
     if not isinstance(items, list):
         raise InputError("compliance", "give c_rad_per_Nm (catalogue form) or lumped (mass-free form)")
     for k, item in enumerate(items):
-        if not isinstance(item, dict) or item.get("term") not in names:
+        if not isinstance(item, dict) or not isinstance(item.get("term"), str) or item["term"] not in names:
             raise InputError(f"compliance.lumped[{k}].term", "unknown term")
         values[names[item["term"]]] = _number(item, "value", f"compliance.lumped[{k}]")
         if "sigma" in item:

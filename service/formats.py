@@ -58,6 +58,10 @@ def read_json(path: str | Path) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise FileInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
+    except RecursionError:
+        raise FileInputError(path, "", "invalid JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer literal of thousands of digits
+        raise FileInputError(path, "", f"invalid JSON: {exc}"[:200]) from None
 
 
 def load(path: str | Path, parse):

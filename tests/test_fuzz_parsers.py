@@ -226,11 +226,6 @@ def test_geocom_text(text):
     _geocom(("%R1P," + text).encode("utf-8", "surrogatepass"))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: decode_reply raises ValueError (int() of more than 4300 digits), not FrameError; "
-    "the 1024-byte line framer keeps it off the wire path, but decode_reply promises FrameError",
-)
 def test_bug_geocom_return_code_digit_limit():
     with pytest.raises(FrameError):
         geocom.decode_reply(b"%R1P,0,0:" + b"9" * 5000 + b"\r\n")

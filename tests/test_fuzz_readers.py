@@ -271,31 +271,16 @@ def _check_model(m) -> None:
 def _check_map(m) -> None:
     assert isinstance(m, RegisterMap) and 1 <= m.joints <= 12
     for f in m.fields.values():
-        if f.stride < 0:  # known bug: test_bug_map_negative_stride
-            continue
         assert 0 <= f.address <= 65535 and all(0 <= a <= 65535 for a in f.addresses())
         assert math.isfinite(f.scale) and f.scale != 0 and math.isfinite(f.offset)
 
 
 # -- known bugs -----------------------------------------------------------------------------------------
 #
-# Each is pinned by a strict xfail with its exact input at the end of this module. So that the fuzz
-# tests keep hunting for *other* failures meanwhile, an exception raised at one of these places
-# (type, file, function of the innermost frame) is tolerated; any other stray exception fails.
-# Remove an entry when its xfail turns into a pass.
-KNOWN_BUGS = {
-    ("OverflowError", "metrology/robot.py", "number"),  # math.isfinite(10**400)
-    ("RecursionError", "service/formats.py", "read_json"),  # json.loads of deep nesting
-    ("RecursionError", "json/decoder.py", "raw_decode"),
-    ("ValueError", "json/decoder.py", "raw_decode"),  # integer literal of more than 4300 digits
-    ("OverflowError", "drivers/safety.py", "validate_limits"),  # joint_limits_deg with 10**400
-    ("OverflowError", "drivers/safety.py", "<genexpr>"),
-    *(
-        (t, "drivers/robots/modbus.py", f)
-        for t in ("TypeError", "AttributeError", "ValueError", "OverflowError")
-        for f in ("load_map", "_field", "<dictcomp>")
-    ),
-}
+# Each bug the fuzzing found is pinned by a test with its exact input at the end of this module (they
+# were strict xfails until fixed). While one is open, its place (type, file, function of the innermost
+# frame) can be listed here so the fuzz tests keep hunting for other failures.
+KNOWN_BUGS: set[tuple[str, str, str]] = set()  # all fixed; the test_bug_* tests below pin them
 
 
 def known_bug(exc: BaseException) -> bool:
@@ -450,7 +435,6 @@ def test_read_json_missing_file():
         formats.robot_from_arg(str(TMP / "nope.json"))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: read_json lets RecursionError out of json.loads on deeply nested JSON")
 def test_read_json_deep_nesting():
     p = _write("deep.json", "[" * 100_000 + "]" * 100_000)
     with pytest.raises(FileInputError):
@@ -608,7 +592,6 @@ def _bug(reason: str):
     return pytest.mark.xfail(strict=True, reason=f"BUG: {reason}")
 
 
-@_bug("metrology.robot.number: math.isfinite(10**400) raises OverflowError, not InputError")
 def test_bug_sweeps_huge_int():
     d = _copy(SWEEPS_DOC)
     d["sweeps"][0]["points"][0]["xyz_mm"][0] = BIG
@@ -616,13 +599,11 @@ def test_bug_sweeps_huge_int():
         formats.sweeps_from_dict(d)
 
 
-@_bug("metrology.robot.number: OverflowError on a huge integer joint angle")
 def test_bug_joints_huge_int():
     with pytest.raises(InputError):
         formats.joints_from_dict({"format": formats.JOINTS, "joints_deg": [[BIG, 0, 0, 0, 0, 0]]})
 
 
-@_bug("metrology.robot.number: OverflowError on a huge integer in a model (base.rpy_deg)")
 def test_bug_model_huge_int():
     d = _copy(MODEL_DOC)
     d["base"]["rpy_deg"][2] = -BIG
@@ -630,82 +611,69 @@ def test_bug_model_huge_int():
         model_from_dict(d)
 
 
-@_bug("the CLI prints a traceback (OverflowError) for a joints file holding a 401-digit integer")
 def test_bug_cli_predict_huge_int():
     d = {"format": formats.JOINTS, "joints_deg": [[BIG, 0, 0, 0, 0, 0]]}
     _cli_strict("predict", "ha06", _dump("bigjoints.json", d))
 
 
-@_bug("read_json: json.loads raises ValueError (int of more than 4300 digits), not FileInputError")
 def test_bug_read_json_int_digit_limit():
     with pytest.raises(FileInputError):
         formats.read_json(_write("digits.json", "1" * 5000))
 
 
-@_bug("load_map: fields = 1e308 raises TypeError ('float' object is not iterable)")
 def test_bug_map_fields_not_a_table():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "fields": 1e308})
 
 
-@_bug("load_map: [defaults] not a table raises TypeError ('list' object is not a mapping)")
 def test_bug_map_defaults_not_a_table():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "defaults": []})
 
 
-@_bug("load_map: a field that is not a table raises TypeError ('float' object is not a mapping)")
 def test_bug_map_field_not_a_table():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "fields": {**MAP_DOC["fields"], "speed": 1.5}})
 
 
-@_bug("load_map: handshake not a table raises AttributeError ('str' object has no attribute 'items')")
 def test_bug_map_handshake_not_a_table():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "handshake": "x"})
 
 
-@_bug("load_map: handshake value 'abc' raises a bare ValueError (could not convert string to float)")
 def test_bug_map_handshake_string():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "handshake": {"poll_s": "abc"}})
 
 
-@_bug("load_map: handshake value 10**400 raises OverflowError")
 def test_bug_map_handshake_huge_int():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "handshake": {"poll_s": BIG}})
 
 
-@_bug("load_map: faults not a table raises AttributeError ('int' object has no attribute 'items')")
 def test_bug_map_faults_not_a_table():
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "faults": 3})
 
 
-@_bug("load_map: a list as fields.speed.type raises TypeError (unhashable type: 'list')")
 def test_bug_map_type_unhashable():
     fields = {**MAP_DOC["fields"], "speed": {**MAP_DOC["fields"]["speed"], "type": ["uint16"]}}
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "fields": fields})
 
 
-@_bug("load_map: fields.target.scale = 10**400 raises OverflowError (float() in _field)")
 def test_bug_map_scale_huge_int():
     fields = {**MAP_DOC["fields"], "target": {**MAP_DOC["fields"]["target"], "scale": BIG}}
     with pytest.raises(MapError):
         load_map({**MAP_DOC, "fields": fields})
 
 
-@_bug("load_map: fields.target.address = inf (TOML) raises OverflowError (int(inf) in _field)")
 def test_bug_map_address_inf_toml():
     text = Path(EXAMPLE_MAP).read_text(encoding="utf-8").replace("address = 100", "address = inf", 1)
     with pytest.raises(MapError):
         load_map(_write("inf.toml", text))
 
 
-@_bug("load_map: joint_limits_deg with 10**400 raises OverflowError (validate_limits catches only ValueError)")
 def test_bug_map_limits_huge_int():
     limits = [list(p) for p in MAP_DOC["joint_limits_deg"]]
     limits[4][1] = BIG
@@ -720,7 +688,6 @@ def _cli_strict(*argv: str) -> None:
     assert code == 2 and len(err.getvalue().splitlines()) == 1
 
 
-@_bug("load_map accepts a negative stride: fields.target.stride = -100 gives addresses 100, 0, -100 ... -400")
 def test_bug_map_negative_stride():
     fields = {**MAP_DOC["fields"], "target": {**MAP_DOC["fields"]["target"], "stride": -100}}
     with pytest.raises(MapError):

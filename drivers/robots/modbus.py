@@ -151,7 +151,8 @@ class RegisterMap:
 
 
 def load_map(source: str | Path | Mapping[str, Any] = EXAMPLE_MAP) -> RegisterMap:
-    """Read and check a register map (a TOML file, or its parsed dictionary)."""
+    """Read and check a register map (a TOML file, or its parsed dictionary); :class:`MapError`
+    naming the file and the field for anything malformed."""
     where = "register map" if isinstance(source, Mapping) else str(source)
     if isinstance(source, Mapping):
         doc = dict(source)
@@ -160,7 +161,16 @@ def load_map(source: str | Path | Mapping[str, Any] = EXAMPLE_MAP) -> RegisterMa
             doc = tomllib.loads(Path(source).read_text(encoding="utf-8"))
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise MapError(f"{where}: {exc}") from None
+    try:
+        return _check_map(doc, where)
+    except MapError:
+        raise
+    except (TypeError, AttributeError, ValueError, OverflowError, KeyError) as exc:
+        # A section of the wrong shape (a number where a table belongs, a list where a string does).
+        raise MapError(f"{where}: malformed map: {type(exc).__name__}: {exc}"[:300]) from None
 
+
+def _check_map(doc: dict[str, Any], where: str) -> RegisterMap:
     def bad(msg: str) -> MapError:
         return MapError(f"{where}: {msg}")
 
@@ -238,8 +248,10 @@ def _field(spec: dict[str, Any], name: str, joints: int, bad) -> Field:
         stride = int(spec.get("stride", 0))
     except KeyError:
         raise bad(f"fields.{name}.address is missing") from None
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise bad(f"fields.{name}: {exc}") from None
+    if stride < 0:
+        raise bad(f"fields.{name}.stride must not be negative, got {stride}")
     if not 0 <= address <= 65535:
         raise bad(f"fields.{name}.address must be 0..65535, got {address}")
     if not 0 <= device_id <= 255:

@@ -170,11 +170,14 @@ def decode_reply(line: bytes) -> Reply:
     m = _REPLY.match(text)
     if m is None:
         raise FrameError(f"not a GeoCOM reply: {text[:80]!r}")
-    com_rc = int(m.group(1))
+    try:
+        com_rc, trid, rc = int(m.group(1)), int(m.group(2) or 0), int(m.group(3) or 0)
+    except ValueError:  # a number of thousands of digits
+        raise FrameError(f"not a GeoCOM reply (number out of range): {text[:80]!r}") from None
     if m.group(3) is None and com_rc == 0:
         raise FrameError(f"GeoCOM reply without a return code: {text[:80]!r}")
     values = tuple(v.decode("ascii", "replace") for v in m.group(4).split(b",")[1:]) if m.group(4) else ()
-    return Reply(com_rc, int(m.group(2) or 0), int(m.group(3) or 0), values)
+    return Reply(com_rc, trid, rc, values)
 
 
 frame_length = line_framer(b"\n", max_bytes=1024)
