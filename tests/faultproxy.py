@@ -99,14 +99,21 @@ class _Conn:
 
 
 class FaultProxy:
-    """``FaultProxy(upstream_host, upstream_port)``; ``await start()`` or ``async with``."""
+    """``FaultProxy(upstream_host, upstream_port)``; ``await start()`` or ``async with``. For a driver
+    with fixed ports (UR: 29999, 30003, 30004) run one proxy per port on another loopback address."""
 
     def __init__(
-        self, upstream_host: str, upstream_port: int, *, host: str = "127.0.0.1", lifetime_s: float = 120.0
+        self,
+        upstream_host: str,
+        upstream_port: int,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        lifetime_s: float = 120.0,
     ) -> None:
         self.upstream = (_loopback(upstream_host), int(upstream_port))
         self.host = _loopback(host)
-        self.port = 0
+        self.port = int(port)  # 0: a free port (for drivers with fixed ports, give one on another 127.x)
         self.lifetime_s = lifetime_s
         self.up = Direction("up")
         self.down = Direction("down")
@@ -127,7 +134,7 @@ class FaultProxy:
         self.refuse = False
 
     async def start(self) -> FaultProxy:
-        self._server = await asyncio.start_server(self._accept, self.host, 0)
+        self._server = await asyncio.start_server(self._accept, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
         self._watchdog = asyncio.create_task(self._expire(), name=f"faultproxy-{self.port}-watchdog")
         return self

@@ -304,6 +304,93 @@ def test_modbus_read_back_after_a_cut_move_does_not_report_ready_while_the_robot
     _modbus_behind_proxy(body)
 
 
+# -- UR: ur-rtde in a worker process, against the controller emulator in a process of its own ------------
+
+UR_PORTS = (29999, 30003, 30004)  # fixed in ur-rtde: one proxy per port, on a loopback address of its own
+UR_FAULTS = {
+    "latency_below_timeout": (lambda p: p.down.set(latency_s=0.02), None),
+    "single_bytes": (lambda p: p.down.set(slice_bytes=1, slice_gap_s=0.0), None),
+    "reset_mid_frame": (lambda p: p.down.set(cut_after=100, cut="reset"), "error"),
+    "truncate_then_stall": (lambda p: p.down.set(cut_after=100, cut="stall"), "error"),
+}
+
+
+@pytest.fixture(scope="module")
+def ur_emulator():
+    pytest.importorskip("rtde_control", reason="ur-rtde==1.6.5 is not installed")
+    from robot_options import loopback_host
+
+    from sim.emulators.ur import URControllerProcess
+
+    with URControllerProcess(loopback_host(), real_time_factor=4.0) as emu:
+        yield emu
+
+
+async def _ur_fault(emu, setup, after_s: float = 0.7):
+    from robot_options import loopback_host
+
+    from drivers.robots.ur import URRobot, URSettings
+
+    front = loopback_host()
+    proxies = [await FaultProxy(emu.host, p, host=front, port=p, lifetime_s=30).start() for p in UR_PORTS]
+    robot = URRobot(URSettings(front))
+    try:
+        await robot.connect(10.0)
+        await robot.joints(2.0)
+        setup(proxies[2])  # the RTDE stream (30004), controller to driver
+        await asyncio.sleep(after_s)  # past stale_s (0.5 s): the driver must not serve old data as new
+        t0 = time.monotonic()
+        try:
+            value, outcome = await asyncio.wait_for(robot.joints(2.0), 2.0 + 2.0), None
+        except TimeoutError as exc:
+            if not isinstance(exc, RobotTimeout):
+                raise AssertionError("UR joints() hung past its timeout") from exc
+            value, outcome = None, exc
+        except Exception as exc:  # noqa: BLE001 - checked by the caller
+            value, outcome = None, exc
+        elapsed, state = time.monotonic() - t0, robot.state
+        for p in proxies:
+            p.clear()
+        await robot.connect(10.0)
+        assert len(await robot.joints(2.0)) == 6  # back once the fault is gone
+        return value, outcome, elapsed, state
+    finally:
+        await robot.close(3.0)
+        for p in proxies:
+            await p.aclose()
+
+
+@pytest.mark.parametrize("fault", list(UR_FAULTS))
+def test_ur_proxy_fault_gives_typed_error_in_time_or_succeeds(ur_emulator, fault):
+    import multiprocessing
+
+    setup, expect = UR_FAULTS[fault]
+    children = {p.pid for p in multiprocessing.active_children()}
+    value, outcome, elapsed, _ = run_checked(lambda: _ur_fault(ur_emulator, setup), limit_s=40.0)
+    assert {p.pid for p in multiprocessing.active_children()} <= children  # the worker process is gone
+    FIGURES.append(("ur", fault, elapsed, 2.0, type(outcome).__name__ if outcome else "ok"))
+    print(f"FAULT ur      {fault:22s} {elapsed:6.3f} s (timeout 2.0 s) -> {FIGURES[-1][-1]}")
+    if expect is None:
+        assert outcome is None and value is not None, outcome
+    else:
+        from drivers.errors import DeviceError
+
+        assert isinstance(outcome, DeviceError), repr(outcome)
+    assert elapsed < 2.0 + 1.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: when the RTDE socket is reset (RST) mid-stream, UR joints() runs into its own timeout "
+    "(RobotTimeout after 2 s) and the state stays ready, where drivers/robots/ur.py documents Disconnected for a "
+    "lost link (a stalled stream is Disconnected within 10 ms, as documented)",
+)
+def test_ur_reset_rtde_stream_is_disconnected_as_documented(ur_emulator):
+    _, outcome, _, state = run_checked(lambda: _ur_fault(ur_emulator, UR_FAULTS["reset_mid_frame"][0]), limit_s=40.0)
+    assert isinstance(outcome, Disconnected), repr(outcome)
+    assert state is not RobotState.READY
+
+
 def test_proxy_is_loopback_only_and_stops_by_itself():
     with pytest.raises(ValueError, match="loopback"):
         FaultProxy("192.0.2.1", 700)
