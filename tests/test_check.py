@@ -265,6 +265,6 @@ def test_check_job_on_a_service_cell(calibrated, tmp_path):
 
     doc = asyncio.run(main())
     assert doc["cell"] == "cell-1" and doc["summary"]["n"] == 8
-    assert sink.kinds().count("pose") == 8 and sink.kinds()[-1] == "result"
+    assert sink.kinds().count("pose") == 8 and sink.kinds()[-2:] == ["result", "state"]  # the result, then the end
     # The service's sim cell of the same seed is the same truth: the calibration still holds.
     assert doc["verdict"] == "still-good", doc["summary"]

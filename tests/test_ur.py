@@ -276,6 +276,7 @@ def test_stop_timeout_and_cancellation_stop_the_robot(shared):
             await r.move_joints([far(q[0], 300), 0, 0, 0, 0, 0], 60, 0.3)
         assert time.monotonic() - t < 0.3 + 1
         assert shared.stats()["stops"] > stops
+        await asyncio.sleep(0.2)  # the stop has landed and the 125 Hz telemetry caught up
         q1 = await r.joints(2)
         await asyncio.sleep(0.15)
         q2 = await r.joints(2)
