@@ -13,8 +13,7 @@ example); ur-rtde's ports are fixed. ``--timeout`` bounds each of connect, the m
 Exit status: 0 done; 1 the robot failed (one line on stderr names the error); 2 bad usage or a
 rejected target (nothing was sent to the robot then).
 
-Wire into the main parser with ``register(subparsers)``; ``python -m service.cli_robot`` runs
-these commands on their own.
+Wired into ``arcpose`` with ``register(subparsers)``.
 """
 
 from __future__ import annotations
@@ -24,7 +23,6 @@ import asyncio
 import json
 import math
 import sys
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -151,18 +149,3 @@ def register(subparsers) -> None:
     m.add_argument("--joints-deg", required=True, help="target joints, comma-separated degrees: a,b,c,d,e,f")
     m.add_argument("--speed-deg-s", type=float, default=10.0, help="joint speed, deg/s (default 10)")
     m.set_defaults(func=cmd_robot_move)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="arcpose", description="One robot controller.")
-    register(p.add_subparsers(dest="command", required=True))
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -9,8 +9,7 @@
 
 Exit status: 0 done; 1 the device failed (one line on stderr names the error); 2 bad usage.
 
-Wire into the main parser with ``register(subparsers)``; ``python -m service.cli_tracker`` runs
-these two commands on their own.
+Wired into ``arcpose`` with ``register(subparsers)``.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ import asyncio
 import json
 import math
 import sys
-from collections.abc import Sequence
 
 from drivers.errors import DeviceError
 from drivers.trackers import TRACKER_DRIVERS, make_tracker
@@ -102,18 +100,3 @@ def register(subparsers) -> None:
     e.add_argument("--port", type=int, help="port to listen on (default: the protocol's; 0 lets the OS choose)")
     e.add_argument("--seed", type=int, default=0, help="seed of the simulated cell (default 0)")
     e.set_defaults(func=cmd_emulate)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="arcpose", description="One tracker, or one protocol emulator.")
-    register(p.add_subparsers(dest="command", required=True))
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

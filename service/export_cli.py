@@ -706,19 +706,3 @@ def provenance_from_store(store: Any, job_id: str, model_dict: dict[str, Any] | 
 def same_model(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Whether two ``arcpose.robot/1`` documents are the same model, number for number."""
     return model_digest(a) == model_digest(b)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m service.export_cli export|check ...``: the two commands on their own."""
-    p = argparse.ArgumentParser(prog="arcpose")
-    register(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except (FileInputError, UsageError) as exc:
-        print(f"arcpose: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

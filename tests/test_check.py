@@ -16,6 +16,7 @@ import pytest
 from metrology import planning
 from metrology.robot import model_to_dict
 from service import export_cli, formats
+from service.cli import main as cli_main
 from service.sequencer.engine import Engine, JobState
 from service.sequencer.plan import AutoPlan, Plan, resolve
 from service.sequencer.sinks import MemorySink
@@ -109,7 +110,7 @@ def test_check_configurations_are_in_view_and_sensitive(calibrated):
 def test_check_command(calibrated, tmp_path, capsys):
     folder = calibrated["folder"]
     out = tmp_path / "check.json"
-    rc = export_cli.main(
+    rc = cli_main(
         [
             "check",
             str(folder / "model.json"),
@@ -125,10 +126,10 @@ def test_check_command(calibrated, tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["verdict"] == "still-good" and doc["cell"] == f"sim-{SEED}"
     assert "verdict: still-good" in capsys.readouterr().out
-    rc = export_cli.main(["check", str(folder / "model.json"), "--seed", str(SEED), "--drift", "a2=0.4"])
+    rc = cli_main(["check", str(folder / "model.json"), "--seed", str(SEED), "--drift", "a2=0.4"])
     assert rc == export_cli.EXIT_RECALIBRATE
-    assert export_cli.main(["check", str(folder / "model.json"), "--threshold-mm", "-1"]) == 2
-    assert export_cli.main(["check", str(folder / "model.json"), "--drift", "zz=1"]) == 2
+    assert cli_main(["check", str(folder / "model.json"), "--threshold-mm", "-1"]) == 2
+    assert cli_main(["check", str(folder / "model.json"), "--drift", "zz=1"]) == 2
     assert "zz" in capsys.readouterr().err
 
 
@@ -137,31 +138,28 @@ def test_export_command_every_format(calibrated, tmp_path):
     model, report = str(folder / "model.json"), str(folder / "report.json")
     for fmt, name in (("urdf", "m.urdf"), ("ur-kinematics", "m.yaml"), ("dh-csv", "m.csv")):
         if fmt == "ur-kinematics":
-            assert export_cli.main(["export", model, "--to", fmt, "-o", str(tmp_path / name)]) == 0
+            assert cli_main(["export", model, "--to", fmt, "-o", str(tmp_path / name)]) == 0
             continue
-        assert export_cli.main(["export", model, "--to", fmt, "--report", report, "-o", str(tmp_path / name)]) == 0
+        assert cli_main(["export", model, "--to", fmt, "--report", report, "-o", str(tmp_path / name)]) == 0
     assert (tmp_path / "m.urdf").read_text().startswith("<?xml")
     assert "identified" in (tmp_path / "m.csv").read_text()
     pts = tmp_path / "joints.json"
     formats.write_json(pts, formats.joints_to_dict(np.radians([[10, 20, 30, 40, 50, 60], [0, 30, -20, 10, 40, 0]])))
     assert (
-        export_cli.main(
-            ["export", model, "--to", "joint-correction", "--points", str(pts), "-o", str(tmp_path / "jc.json")]
-        )
+        cli_main(["export", model, "--to", "joint-correction", "--points", str(pts), "-o", str(tmp_path / "jc.json")])
         == 0
     )
     jc = json.loads((tmp_path / "jc.json").read_text())
     assert jc["summary"]["n"] == 2 and jc["summary"]["converged"] == 2
     assert min(r["error_before_mm"] for r in jc["rows"]) > 0.01  # two points are not fitted away
     assert (
-        export_cli.main(["export", model, "--to", "accuracy-map", "--report", report, "-o", str(tmp_path / "map.json")])
-        == 0
+        cli_main(["export", model, "--to", "accuracy-map", "--report", report, "-o", str(tmp_path / "map.json")]) == 0
     )
     assert (tmp_path / "map.png").stat().st_size > 10_000
     # Without a covariance, no accuracy map; a bad joints file names itself.
-    assert export_cli.main(["export", model, "--to", "accuracy-map", "-o", str(tmp_path / "x.json")]) == 2
+    assert cli_main(["export", model, "--to", "accuracy-map", "-o", str(tmp_path / "x.json")]) == 2
     formats.write_json(pts, {"format": "arcpose.joints/1", "joints_deg": [[0, 0, 0, 0, 0, 999]]})
-    assert export_cli.main(["export", model, "--to", "joint-correction", "--points", str(pts)]) == 2
+    assert cli_main(["export", model, "--to", "joint-correction", "--points", str(pts)]) == 2
     assert not (tmp_path / "x.json").exists()
 
 

@@ -1,7 +1,7 @@
 """``arcpose emulate`` and ``arcpose tracker measure`` (service/cli_tracker.py), the tracker driver
 registry, and the closed-SDK seam (drivers/trackers/sdk.py).
 
-The emulators run as real foreground processes (``python -m service.cli_tracker emulate ...``),
+The emulators run as real foreground processes (``arcpose emulate ...``),
 stopped with Ctrl-C (SIGINT); ``tracker measure`` talks to them over TCP and, for GeoCOM, over
 the emulator's pty from another process.
 """
@@ -29,6 +29,7 @@ from drivers.trackers.emscon import EmsconTracker
 from drivers.trackers.geocom import GeoComTracker
 from drivers.trackers.sdk import PointSource, SdkBeamBroken, SdkNotReady, SdkTracker
 from service import cli_tracker
+from service.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +53,7 @@ class Emulator:
 
     def __init__(self, name: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli_tracker", "emulate", name, "--port", "0", "--seed", "2"],
+            [sys.executable, "-m", "service.cli", "emulate", name, "--port", "0", "--seed", "2"],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -73,7 +74,7 @@ class Emulator:
 
 
 def measure_json(capsys, *argv) -> dict:
-    code = cli_tracker.main(["tracker", "measure", *argv])
+    code = cli_main(["tracker", "measure", *argv])
     out = capsys.readouterr()
     assert code == 0, out.err
     lines = out.out.strip().splitlines()
@@ -107,7 +108,7 @@ def test_emulate_geocom_over_tcp_and_its_pty(capsys):
 
 
 def test_unknown_emulator_is_a_clean_error(capsys):
-    assert cli_tracker.main(["emulate", "nosuch"]) == 2
+    assert cli_main(["emulate", "nosuch"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("arcpose: error: no emulator named 'nosuch' (available: ") and "emscon" in err
     assert err.count("\n") == 1
@@ -116,18 +117,18 @@ def test_unknown_emulator_is_a_clean_error(capsys):
 def test_measure_errors(capsys):
     t0 = time.monotonic()
     assert (
-        cli_tracker.main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://127.0.0.1:1", "--timeout", "1"])
+        cli_main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://127.0.0.1:1", "--timeout", "1"])
         == 1
     )
     assert time.monotonic() - t0 < 2.0
     err = capsys.readouterr().err
     assert err.startswith("arcpose: error: TrackerLinkLost: ") and err.count("\n") == 1
-    assert cli_tracker.main(["tracker", "measure", "--driver", "geocom", "--url", "http://x"]) == 2
+    assert cli_main(["tracker", "measure", "--driver", "geocom", "--url", "http://x"]) == 2
     assert "unknown scheme" in capsys.readouterr().err
-    assert cli_tracker.main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://h:1", "--timeout", "0"]) == 2
+    assert cli_main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://h:1", "--timeout", "0"]) == 2
     assert "--timeout" in capsys.readouterr().err
     with pytest.raises(SystemExit) as info:
-        cli_tracker.main(["tracker", "measure", "--driver", "nosuch", "--url", "tcp://h:1"])
+        cli_main(["tracker", "measure", "--driver", "nosuch", "--url", "tcp://h:1"])
     assert info.value.code == 2
 
 

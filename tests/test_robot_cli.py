@@ -12,7 +12,8 @@ import threading
 import pytest
 from robot_options import loopback_host
 
-from service.cli_robot import EXIT_DEVICE, EXIT_USAGE, main, register
+from service.cli import main
+from service.cli_robot import EXIT_DEVICE, EXIT_USAGE, register
 from sim.emulators.modbus import ModbusRobotEmulator
 
 
