@@ -504,17 +504,13 @@ async def test_a_garbled_tracker_reply_stores_nothing(api):
     async with wired(api) as w:
         job, points, events, n = await _garble_a_reply(w)
     _no_duplicates(points)
-    # nothing was stored after the garbled reply: the job stopped with the typed error
-    assert job["state"] == "failed" and len(points) <= n + 1, job
-    assert "TrackerProtocolError" in str(job), job
+    # the garbled reply was not stored: every measurement has one point (the good re-measure), and
+    # the retry shows in the events as a typed tracker error
+    assert job["state"] == "succeeded", job
+    assert any("TrackerProtocolError" in str(e) for e in events), "no retry event for the garbled reply"
 
 
 @pytest.mark.anyio
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: one garbled tracker reply (TrackerProtocolError) fails the whole job; the engine re-measures "
-    "only on BeamBroken, MeasurementTimeout and NotReady (service/sequencer/engine.py _measure)",
-)
 async def test_a_garbled_tracker_reply_is_measured_again_and_the_job_goes_on(api):
     async with wired(api) as w:
         job, points, events, n = await _garble_a_reply(w)
@@ -557,12 +553,6 @@ async def test_protective_stop_pauses_with_no_motion_until_an_operator_resumes_a
 
 
 @pytest.mark.anyio
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: after a protective stop is reset at the controller, resume never continues a job on the "
-    "Modbus driver: its state stays protective_stop (only a move re-reads the fault register) and the engine "
-    "pauses again with 'robot is protective_stop: reset it, then resume'",
-)
 async def test_a_resumed_job_goes_on_after_the_protective_stop_is_reset(api):
     async with wired(api) as w:
         job_id, moves = await _protective_stop(w)

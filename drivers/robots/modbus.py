@@ -432,6 +432,10 @@ class ModbusRobot:
         check_timeout(timeout_s)
         q = await with_timeout(self.read("actual"), timeout_s, RobotTimeout, "Modbus joints")
         self._check_joints(q)
+        if self._state in (RobotState.PROTECTIVE_STOP, RobotState.ESTOP):
+            # Only a read of the fault register learns that the operator reset the controller.
+            with contextlib.suppress(RobotError):
+                await with_timeout(self._check_fault(update_state=True), timeout_s, RobotTimeout, "Modbus fault")
         if self._state is RobotState.UNVERIFIED:
             self._unverified = False
             self._state = RobotState.READY

@@ -29,14 +29,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.interfaces import (
-    BeamBroken,
     DeviceError,
-    MeasurementTimeout,
-    NotReady,
     ProtectiveStop,
     Robot,
     RobotState,
     Tracker,
+    TrackerError,
     validate_target,
 )
 from metrology.calibration import MIN_CALIBRATION_SWEEPS, Calibration, calibrate, fit_sweeps
@@ -259,8 +257,12 @@ class Engine:
                 self.sink.emit("stop_failed", {"device": type(dev).__name__, "error": f"{type(exc).__name__}: {exc}"})
 
     async def _verify_robot(self) -> None:
-        if self.robot.state == RobotState.UNVERIFIED:
-            await self.robot.joints(self.device_timeout_s)
+        # A link lost since the last job is opened again (never a move: only the connection).
+        for dev in (self.robot, self.tracker):
+            if dev.state.value == "disconnected":
+                await dev.connect(self.device_timeout_s)
+        if self.robot.state in (RobotState.UNVERIFIED, RobotState.PROTECTIVE_STOP, RobotState.ESTOP):
+            await self.robot.joints(self.device_timeout_s)  # reads back the position and the state
         if self.robot.state != RobotState.READY:
             raise NotReadyError(f"robot is {self.robot.state.value}, not ready")
 
@@ -287,8 +289,11 @@ class Engine:
             if self._cancel.is_set():
                 raise Cancelled
             self._resume.clear()
-            if self.robot.state == RobotState.UNVERIFIED:
-                await self.robot.joints(self.device_timeout_s)
+            if self.robot.state != RobotState.READY:
+                try:  # a read refreshes what drivers learn only by asking (a reset protective stop)
+                    await self.robot.joints(self.device_timeout_s)
+                except DeviceError as exc:
+                    log.warning("reading the robot back after resume failed: %s", exc)
             if self.robot.state == RobotState.READY:
                 break
             self._set(JobState.PAUSED, f"robot is {self.robot.state.value}: reset it, then resume")
@@ -411,7 +416,7 @@ class Engine:
             before = await self.robot.joints(self.device_timeout_s)
             try:
                 m = await self.tracker.measure(self.plan.measure_timeout_s)
-            except (BeamBroken, MeasurementTimeout, NotReady) as exc:
+            except TrackerError as exc:  # beam break, timeout, not ready, a garbled or cut reply
                 self.counters["beam_breaks"] += 1
                 last = f"{type(exc).__name__}: {exc}"
                 self.sink.emit(
