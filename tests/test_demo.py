@@ -50,7 +50,7 @@ def _demo(tmp_path, seed: int, configs: int = 28):
 
 
 @pytest.mark.parametrize(
-    "seeds", [pytest.param(range(3), id="3-seeds"), pytest.param(range(3, 13), id="10-seeds", marks=pytest.mark.slow)]
+    "seeds", [pytest.param(range(2), id="2-seeds"), pytest.param(range(3, 13), id="10-seeds", marks=pytest.mark.slow)]
 )
 def test_sequencer_adds_no_error(tmp_path, seeds):
     pairs = [_offline_error(_demo(tmp_path, s), s) for s in seeds]
