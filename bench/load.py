@@ -215,8 +215,8 @@ def part_load(tmp: Path, seconds: float, rate: float, clients: int, sse: int, rt
             time.sleep(base_s)
             _cancel(c, job)
             unloaded = per_point_s(_points(c, job), since=t0, until=t0 + base_s)
-            # loaded: a job long enough to outlast the load
-            need = math.ceil((seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
+            # loaded: a job long enough to outlast the load even if the load slows it threefold
+            need = math.ceil(3 * (seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
             job = _start_job(c, min(2000, need))
         out = asyncio.run(_load(srv.url, job, rate, clients, sse, seconds))
         with srv.client() as c:
