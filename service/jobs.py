@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 from metrology.calibration import Calibration
 from metrology.robot import model_from_dict, model_to_dict
@@ -45,7 +45,7 @@ class Configurations(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     planned: PlannedSet | None = None
-    joints_deg: list[list[float]] | None = Field(None, min_length=1, max_length=2000)
+    joints_deg: list[list[StrictFloat | StrictInt]] | None = Field(None, min_length=1, max_length=2000)
 
     @model_validator(mode="after")
     def _one(self) -> Configurations:

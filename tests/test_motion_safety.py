@@ -19,8 +19,8 @@ keep the engine from stopping the others. SIGTERM on a server leaves the robot s
 ``interrupted``: that is ``test_durability.py::test_sigterm_stops_the_robot_and_leaves_the_job_interrupted``
 (and ``..._with_an_open_event_stream_...``), not repeated here.
 
-Found: the API and ``Plan`` take JSON strings of numbers (``"10"``) and booleans as joint angles
-(pydantic's lax mode turns them into floats), and the robot then moves to them: the strict xfail
+Found and fixed: the API and ``Plan`` took JSON strings of numbers (``"10"``) and booleans as joint
+angles (pydantic's lax mode turned them into floats), and the robot then moved to them; now strict:
 ``test_numeric_strings_and_booleans_are_not_joint_angles``.
 """
 
@@ -289,11 +289,6 @@ def test_the_drivers_own_check_rejects_every_invalid_target(bad) -> None:
     assert _DRIVER_ROBOT.move_count == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: POST /v1/jobs and Plan take JSON strings of numbers and booleans as joint angles "
-    "(pydantic lax mode: '10' -> 10.0, true -> 1.0); the robot then moves to them",
-)
 @anyio
 async def test_numeric_strings_and_booleans_are_not_joint_angles(api) -> None:
     async with api() as (app, client):

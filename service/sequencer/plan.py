@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, field_validator
 
 from metrology import planning
 from metrology.errors import InputError
@@ -64,8 +64,9 @@ class Plan(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     robot: str | dict[str, Any] = "ha06"
-    configurations_deg: list[list[float]] | None = None
-    validation_deg: list[list[float]] | None = None
+    # Strict numbers: "10" or true are refused, never turned into an angle the robot moves to.
+    configurations_deg: list[list[StrictFloat | StrictInt]] | None = None
+    validation_deg: list[list[StrictFloat | StrictInt]] | None = None
     auto: AutoPlan | None = None
     sweep: SweepPlan = SweepPlan()
     settle_s: float = Field(0.2, ge=0.0, le=60.0)
