@@ -8,6 +8,7 @@ moves until an operator resumes one, which continues from its first unfinished c
 from __future__ import annotations
 
 import asyncio
+import bisect
 import hashlib
 import json
 import logging
@@ -198,13 +199,67 @@ class Notifier:
                 self._seen[task] = (job_id, self.version(job_id))
 
 
+class EventTail:
+    """The committed events of the jobs running here, kept in memory, so that event-stream readers
+    (50 dashboards, say) need no store query per event.
+
+    ``begin(job, base)`` starts a job's tail at its newest stored event id ``base``: every later
+    event of that job passes through this runner's sink after its commit and is appended. A reader
+    asks :meth:`after` for the events past its last id; ``None`` means "ask the store" (the job is
+    not running here, the reader is behind ``base``, or the tail dropped what it needs).
+    """
+
+    MAX = 20_000  # events kept per job; older ones are read from the store
+
+    def __init__(self) -> None:
+        self._tails: dict[str, tuple[int, list[int], list[dict[str, Any]]]] = {}
+        self._dropped: dict[str, int] = {}
+
+    def begin(self, job_id: str, base: int) -> None:
+        self._tails[job_id] = (base, [], [])
+        self._dropped[job_id] = base
+
+    def add(self, job_id: str, event: dict[str, Any]) -> None:
+        tail = self._tails.get(job_id)
+        if tail is None:
+            return
+        _, ids, events = tail
+        ids.append(event["id"])
+        events.append(event)
+        if len(ids) > self.MAX:
+            cut = len(ids) // 2
+            self._dropped[job_id] = ids[cut - 1]
+            del ids[:cut], events[:cut]
+
+    def end(self, job_id: str) -> None:
+        self._tails.pop(job_id, None)
+        self._dropped.pop(job_id, None)
+
+    def active(self, job_id: str) -> bool:
+        return job_id in self._tails
+
+    def after(self, job_id: str, last: int) -> list[dict[str, Any]] | None:
+        tail = self._tails.get(job_id)
+        if tail is None or last < self._dropped[job_id]:
+            return None
+        _, ids, events = tail
+        return events[bisect.bisect_right(ids, last) :]
+
+
 class StoreSink:
     """Engine events into the store (committed), then a wake-up for readers."""
 
     def __init__(
-        self, store: Store, job_id: str, notifier: Notifier, metrics: Any = None, publisher: Any = None
+        self,
+        store: Store,
+        job_id: str,
+        notifier: Notifier,
+        metrics: Any = None,
+        publisher: Any = None,
+        tail: EventTail | None = None,
     ) -> None:
         self.store, self.job_id, self.notifier, self.metrics = store, job_id, notifier, metrics
+        self.tail = tail
         self.publisher = publisher  # MQTT, for cell scheduling (service.mqtt)
         self.engine: Engine | None = None
         self.last_event_id = 0
@@ -215,13 +270,11 @@ class StoreSink:
             progress["done"] = data["done"]  # the sweep just finished counts
         if progress is not None and kind == "skipped":
             progress["done"] += 1  # a skipped sweep is finished too
+        stored = data
         if kind == "state":
-            eid = self.store.set_state(
-                self.job_id,
-                data["state"],
-                error=data.get("reason") if data["state"] in ("failed", "interrupted") else None,
-                reason=data.get("reason"),
-            )
+            error = data.get("reason") if data["state"] in ("failed", "interrupted") else None
+            eid = self.store.set_state(self.job_id, data["state"], error=error, reason=data.get("reason"))
+            stored = {"state": data["state"], "reason": data.get("reason"), "error": error}  # as the store has it
         else:
             eid = self.store.record(
                 self.job_id, kind, data, progress if kind in ("point", "checkpoint", "skipped") else None
@@ -230,6 +283,8 @@ class StoreSink:
             self.metrics.event(kind, data)
         if eid is not None:
             self.last_event_id = eid
+            if self.tail is not None:
+                self.tail.add(self.job_id, {"id": eid, "kind": kind, "data": stored, "at": None})
         self.notifier.notify(self.job_id)
         if self.publisher is not None and (eid is not None or kind != "state"):
             self.publisher.emit(self.job_id, kind, {**data, "progress": progress} if progress else data, eid)
@@ -257,6 +312,7 @@ class CellRunner:
         self.publisher = publisher
         self._pending: tuple[str, dict[str, bool]] | None = None  # a claimed job still being planned
         self.notifier = Notifier()
+        self.tail = EventTail()  # the running job's committed events, for event-stream readers
         self.current: tuple[str, Engine] | None = None
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
@@ -355,7 +411,8 @@ class CellRunner:
             self._pending = None
         completed = _sweeps_from_store(await asyncio.to_thread(self.store.completed_sweeps, job_id))
         passes = await asyncio.to_thread(self.store.last_passes, job_id)
-        sink = StoreSink(self.store, job_id, self.notifier, self.metrics, self.publisher)
+        self.tail.begin(job_id, await asyncio.to_thread(self.store.last_event_id, job_id))
+        sink = StoreSink(self.store, job_id, self.notifier, self.metrics, self.publisher, self.tail)
 
         async def save(cal: Calibration) -> None:
             await asyncio.to_thread(self._save_result, job_id, cal)
@@ -389,6 +446,7 @@ class CellRunner:
             await engine.run()
         finally:
             self.current = None
+            self.tail.end(job_id)
             self.notifier.notify(job_id)
 
     def _save_result(self, job_id: str, cal: Calibration) -> None:

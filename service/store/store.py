@@ -368,6 +368,11 @@ class Store:
             ).all()
             return {sweep: int(p) for sweep, p in rows}
 
+    def last_event_id(self, job_id: str) -> int:
+        """The id of the job's newest stored event (0 if none)."""
+        with self.session() as s:
+            return int(s.scalar(select(func.max(Event.id)).where(Event.job_id == job_id)) or 0)
+
     def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[dict[str, Any]]:
         with self.session() as s:
             rows = s.scalars(

@@ -336,13 +336,28 @@ async def events(
     async def stream():
         last = start
         idle = 0.0
+        tail = ctx.runner.tail
         while True:
-            batch = await run_in_threadpool(ctx.store.events, job_id, last, 500)
+            # A job running here is served from memory (no store query per event and reader); the
+            # store answers for the rest: replay from far back, or a job that is not running here.
+            batch = tail.after(job_id, last)
+            live = batch is not None
+            if batch is None:
+                batch = await run_in_threadpool(ctx.store.events, job_id, last, 500)
             for ev in batch:
                 yield _sse(ev)
                 last = ev["id"]
             if batch:
                 idle = 0.0
+                continue
+            if live and tail.active(job_id):
+                if ctx.runner.closing or await request.is_disconnected():
+                    return
+                await ctx.runner.notifier.wait(job_id, 1.0)
+                idle += 1.0
+                if idle >= 15.0:
+                    idle = 0.0
+                    yield ": keep-alive\n\n"
                 continue
             job = await run_in_threadpool(ctx.store.get_job, job_id)
             if job is None or job["state"] in {s.value for s in TERMINAL}:
