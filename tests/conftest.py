@@ -21,7 +21,10 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "arcpose"))
 # Fixtures of the service, tracker and robot tests live in their own plugin modules.
 pytest_plugins = ["conftest_api", "conftest_db", "conftest_tracker", "robot_options"]
 
-VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
+# The project's test vectors (DESIGN.md): ../shared/vectors beside the checkout when it is there,
+# else the copy in tests/vectors/ (a clean clone elsewhere, e.g. in CI). A test checks they agree.
+SHARED_VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
+VECTORS = SHARED_VECTORS if SHARED_VECTORS.is_dir() else Path(__file__).resolve().parent / "vectors"
 
 
 @pytest.fixture(scope="session")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,3 +126,14 @@ def test_pose_jacobian_structure_of_translations():
     translations = [0, 1, 2] + [6 + 5 * i + k for i in range(6) for k in (1, 3)] + [6 + 30 + 1, 6 + 30 + 2]
     np.testing.assert_array_equal(jac[0, 3:, translations], 0.0)
     np.testing.assert_allclose(jac[0, :3, :3], np.eye(3))
+
+
+def test_the_vendored_vectors_are_the_shared_ones():
+    """tests/vectors/ is a copy of ../shared/vectors for clones without it; they must not drift."""
+    from conftest import SHARED_VECTORS
+
+    local = Path(__file__).resolve().parent / "vectors"
+    if not SHARED_VECTORS.is_dir():
+        pytest.skip("../shared/vectors is not beside this checkout; the vendored copy is used")
+    for f in sorted(SHARED_VECTORS.glob("*.json")):
+        assert (local / f.name).read_bytes() == f.read_bytes(), f"tests/vectors/{f.name} differs from {f}"
