@@ -19,8 +19,6 @@ are imported by the test modules directly:
 from __future__ import annotations
 
 import asyncio
-import threading
-import time
 from collections.abc import Sequence
 
 import pytest
@@ -43,28 +41,11 @@ def hardware_tracker(request, driver: str) -> str:
 
 
 def run(coro, limit_s: float = 10.0):
-    """Run ``coro`` with a hard time limit; fail if tasks or threads outlive it."""
-    threads_before = set(threading.enumerate())
+    """Run ``coro`` with a hard time limit; fail if tasks, threads or child processes outlive it
+    (the one leak-checking runner of the device tests, in robot_options)."""
+    from robot_options import run as run_checked
 
-    async def main():
-        async with asyncio.timeout(limit_s):
-            result = await coro
-        me = asyncio.current_task()
-        deadline = time.monotonic() + 0.5
-        while (
-            left := {t for t in asyncio.all_tasks() if t is not me and not t.done()}
-        ) and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        assert not left, f"tasks left behind: {left}"
-        return result
-
-    result = asyncio.run(main())
-    # Serial reader threads end within a poll interval (plus pyserial's close time) on their own.
-    deadline = time.monotonic() + 2.0
-    while (extra := set(threading.enumerate()) - threads_before) and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert not extra, f"threads left behind: {extra}"
-    return result
+    return run_checked(coro, limit_s)
 
 
 class ScriptedPeer:
