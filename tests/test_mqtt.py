@@ -146,22 +146,22 @@ class Collector:
 
     async def _run(self) -> None:
         while True:
+            client = aiomqtt.Client(
+                "127.0.0.1", self.port, identifier=self.client_id, clean_session=not self.persistent
+            )
             try:
-                async with aiomqtt.Client(
-                    "127.0.0.1", self.port, identifier=self.client_id, clean_session=not self.persistent
-                ) as c:
+                async with client as c:
                     await c.subscribe(self.filter, qos=1)
                     self.subscribed.set()
-                    try:
-                        async for m in c.messages:
-                            self._keep(m)
-                    except asyncio.CancelledError:
-                        # paho acknowledged these on receipt: keep them, as a real consumer would
-                        while not c._queue.empty():  # noqa: SLF001 - test helper
-                            self._keep(c._queue.get_nowait())  # noqa: SLF001
-                        raise
+                    async for m in c.messages:
+                        self._keep(m)
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.05)
+            finally:
+                # paho acknowledges on receipt, also while the client disconnects: keep what it
+                # queued until the socket closed, as a real consumer would
+                while not client._queue.empty():  # noqa: SLF001 - test helper
+                    self._keep(client._queue.get_nowait())  # noqa: SLF001
 
     def _keep(self, m) -> None:
         if m.payload:
@@ -278,7 +278,9 @@ def _job(cell, configs: int = 10) -> tuple[Engine, MemorySink]:
     return plan, mem
 
 
-async def _run_job_with_restart(port: int, pre: str, restart, persistent_subscriber: Collector | None):
+async def _run_job_with_restart(port: int, pre: str, restart):
+    """Run a 10-configuration job; after 25 events, ``await restart(engine)`` (it restarts the
+    broker while the job goes on)."""
     cell = make_sim_cell("ha06", seed=3, connected=True, real_time_factor=40.0)
     plan, mem = _job(cell)
     pub = MqttPublisher(settings(port, pre, publish_timeout_s=1.0), "cell-r")
@@ -289,7 +291,7 @@ async def _run_job_with_restart(port: int, pre: str, restart, persistent_subscri
     job = asyncio.create_task(engine.run())
     while len(mem.events) < 25:
         await asyncio.sleep(0.01)
-    await asyncio.to_thread(restart)
+    await restart(engine, pub)
     result = await job
     assert result.state == JobState.SUCCEEDED
     assert await pub.wait_idle(15), f"{pub.pending} messages still queued: {pub.last_error}"
@@ -299,13 +301,16 @@ async def _run_job_with_restart(port: int, pre: str, restart, persistent_subscri
 def test_broker_restart_without_persistence_retained_state_is_correct(broker):
     pre = prefix()
 
-    def restart():
+    def kill_and_start():
         broker.stop(signal.SIGKILL)  # everything the broker held is gone
         time.sleep(0.5)
         broker.start()
 
+    async def restart(engine, pub):
+        await asyncio.to_thread(kill_and_start)  # while the job runs and publishes
+
     async def main():
-        pub, mem = await _run_job_with_restart(broker.port, pre, restart, None)
+        pub, mem = await _run_job_with_restart(broker.port, pre, restart)
         got = await retained(broker.port, f"{pre}/#")
         await pub.stop()
         return pub, mem, got
@@ -323,23 +328,34 @@ def test_broker_restart_without_persistence_retained_state_is_correct(broker):
 
 
 def test_broker_restart_no_state_change_is_lost(persistent_broker):
-    """A scheduler with a persistent session is away while the broker restarts in the middle of a
-    job and comes back only after the job: it still receives every event, state changes in order.
-    What it missed can only have come through the publisher's queue and the broker's session."""
+    """A scheduler with a persistent session leaves in the middle of a job, the broker restarts
+    while the job publishes, and the scheduler comes back only after the job: it still receives
+    every event, state changes in order. What it missed can only have come through the
+    publisher's queue (broker down) and the broker's session (scheduler away).
+
+    The scheduler leaves while the job is paused and everything so far is delivered: a QoS 1
+    message the broker writes to a subscriber's socket as that subscriber disconnects is lost by
+    mosquitto 2.0.11 across a restart, which is the broker's and the consumer's business, not the
+    publisher's (the publisher had its PUBACK)."""
     pre = prefix()
     col = Collector(persistent_broker.port, f"{pre}/cell-r/jobs/+/events", "scheduler-1", persistent=True)
-    loop_holder = {}
 
-    def restart():
-        asyncio.run_coroutine_threadsafe(col.stop(), loop_holder["loop"]).result(5)
-        persistent_broker.stop(signal.SIGTERM)  # a clean restart: mosquitto saves its sessions
-        time.sleep(0.5)
-        persistent_broker.start()
+    async def restart(engine, pub):
+        assert engine.pause()
+        while engine.state != JobState.PAUSED:
+            await asyncio.sleep(0.01)
+        assert await pub.wait_idle(5)
+        await asyncio.sleep(0.3)  # the scheduler has what was published (no more is coming)
+        await col.stop()
+        await asyncio.to_thread(persistent_broker.stop, signal.SIGTERM)  # mosquitto saves its sessions
+        assert engine.resume()  # events queue in the publisher while the broker is down
+        await asyncio.sleep(0.5)
+        assert pub.pending > 0
+        await asyncio.to_thread(persistent_broker.start)
 
     async def main():
-        loop_holder["loop"] = asyncio.get_running_loop()
         await col.start()
-        pub, mem = await _run_job_with_restart(persistent_broker.port, pre, restart, col)
+        pub, mem = await _run_job_with_restart(persistent_broker.port, pre, restart)
         await col.start()  # the same client id: the broker hands over what it kept
         await asyncio.sleep(1.0)
         await pub.stop()

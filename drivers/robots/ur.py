@@ -334,7 +334,8 @@ class URRobot:
         await self._move(target, speed)
 
     async def _move(self, target: tuple[float, ...], speed: float) -> None:
-        assert self._worker is not None
+        worker = self._worker  # _rpc may drop it (and set None) while the move is still unwinding
+        assert worker is not None
         self._state = RobotState.MOVING
         move = asyncio.ensure_future(
             self._rpc(
@@ -346,7 +347,7 @@ class URRobot:
                 done, _ = await asyncio.wait([move], timeout=POLL_S)
                 if done:
                     break
-                self._worker.send_nowait("ping")  # heartbeat: the worker stops the robot without it
+                worker.send_nowait("ping")  # heartbeat: the worker stops the robot without it
             q = move.result()
         except BaseException:
             if not move.done():
