@@ -12,9 +12,9 @@ import bisect
 import hashlib
 import json
 import logging
+import threading
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,6 +26,7 @@ from metrology.robot import model_from_dict, model_to_dict
 from metrology.sweep import Sweep
 from service import formats
 from service.devices import Cell
+from service.loop_thread import await_on, call_on, soon_on
 from service.sequencer.engine import Engine, JobState
 from service.sequencer.plan import AutoPlan, Plan, ResolvedPlan, SweepPlan, SweepTask, TolerancePlan, resolve
 from service.store import Store
@@ -122,20 +123,6 @@ def tasks_from_json(rows: list[dict[str, Any]]) -> list[SweepTask]:
     return [SweepTask(r["set"], r["id"], np.array(r["targets_deg"], dtype=float)) for r in rows]
 
 
-def _on_loop(loop: asyncio.AbstractEventLoop | None, fn: Callable[[], None]) -> None:
-    """Run ``fn`` now if this thread runs ``loop`` (or no loop is known), else hand it to the loop:
-    asyncio objects are not thread-safe, and setting one from another thread does not wake the
-    loop (sync routes run in worker threads)."""
-    try:
-        running = asyncio.get_running_loop()
-    except RuntimeError:
-        running = None
-    if loop is None or running is loop or loop.is_closed():
-        fn()
-    else:
-        loop.call_soon_threadsafe(fn)
-
-
 class Notifier:
     """Wakes SSE readers of a job after its events are committed.
 
@@ -151,13 +138,16 @@ class Notifier:
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._versions: OrderedDict[str, int] = OrderedDict()
         self._seen: weakref.WeakKeyDictionary[asyncio.Task, tuple[str, int]] = weakref.WeakKeyDictionary()
-        self._loop: asyncio.AbstractEventLoop | None = None
+        try:  # the readers' loop (the API's); notify() from the job's thread is handed to it
+            self._loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
+        except RuntimeError:
+            self._loop = None
 
     def version(self, job_id: str) -> int:
         return self._versions.get(job_id, 0)
 
     def notify(self, job_id: str) -> None:
-        _on_loop(self._loop, lambda: self._notify(job_id))
+        soon_on(self._loop, lambda: self._notify(job_id))
 
     def notify_all(self) -> None:
         """Wake every waiting reader (the service is stopping)."""
@@ -214,36 +204,41 @@ class EventTail:
     def __init__(self) -> None:
         self._tails: dict[str, tuple[int, list[int], list[dict[str, Any]]]] = {}
         self._dropped: dict[str, int] = {}
+        self._lock = threading.Lock()  # the job's thread adds, the readers' loop reads
 
     def begin(self, job_id: str, base: int) -> None:
-        self._tails[job_id] = (base, [], [])
-        self._dropped[job_id] = base
+        with self._lock:
+            self._tails[job_id] = (base, [], [])
+            self._dropped[job_id] = base
 
     def add(self, job_id: str, event: dict[str, Any]) -> None:
-        tail = self._tails.get(job_id)
-        if tail is None:
-            return
-        _, ids, events = tail
-        ids.append(event["id"])
-        events.append(event)
-        if len(ids) > self.MAX:
-            cut = len(ids) // 2
-            self._dropped[job_id] = ids[cut - 1]
-            del ids[:cut], events[:cut]
+        with self._lock:
+            tail = self._tails.get(job_id)
+            if tail is None:
+                return
+            _, ids, events = tail
+            ids.append(event["id"])
+            events.append(event)
+            if len(ids) > self.MAX:
+                cut = len(ids) // 2
+                self._dropped[job_id] = ids[cut - 1]
+                del ids[:cut], events[:cut]
 
     def end(self, job_id: str) -> None:
-        self._tails.pop(job_id, None)
-        self._dropped.pop(job_id, None)
+        with self._lock:
+            self._tails.pop(job_id, None)
+            self._dropped.pop(job_id, None)
 
     def active(self, job_id: str) -> bool:
         return job_id in self._tails
 
     def after(self, job_id: str, last: int) -> list[dict[str, Any]] | None:
-        tail = self._tails.get(job_id)
-        if tail is None or last < self._dropped[job_id]:
-            return None
-        _, ids, events = tail
-        return events[bisect.bisect_right(ids, last) :]
+        with self._lock:
+            tail = self._tails.get(job_id)
+            if tail is None or last < self._dropped[job_id]:
+                return None
+            _, ids, events = tail
+            return events[bisect.bisect_right(ids, last) :]
 
 
 class StoreSink:
@@ -333,15 +328,20 @@ class CellRunner:
 
     def wake(self) -> None:
         """Look for queued jobs now (safe from any thread)."""
-        _on_loop(self._loop, self._wake.set)
+        soon_on(self._loop, self._wake.set)
 
     async def shutdown(self) -> None:
-        """Stop claiming; a running job is cancelled (the robot stops) and left interrupted."""
+        """Stop claiming; a running job is cancelled (the robot stops) and left interrupted.
+        May be awaited from any loop: the work is done on the runner's."""
         self._closing = True
         self.notifier.notify_all()  # event streams notice and end
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
+        await await_on(self._loop, self._cancel_task())
+
+    async def _cancel_task(self) -> None:
+        task = self._task
+        if task is not None:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
 
     async def _run_loop(self) -> None:
         while not self._closing:
@@ -480,8 +480,12 @@ class CellRunner:
         """Whether this runner holds the job (running, or claimed and still being planned)."""
         return self.engine_for(job_id) is not None or (self._pending is not None and self._pending[0] == job_id)
 
+    async def control(self, job_id: str, action: str) -> bool:
+        """:meth:`request`, from any loop (the API's): it is done on the runner's."""
+        return await call_on(self._loop, lambda: self.request(job_id, action))
+
     def request(self, job_id: str, action: str) -> bool:
-        """Pause, resume or cancel a job this runner holds; call on the event loop."""
+        """Pause, resume or cancel a job this runner holds; call on the runner's loop."""
         engine = self.engine_for(job_id)
         if engine is not None:
             return {"pause": engine.pause, "resume": engine.resume, "cancel": engine.cancel}[action]()

@@ -73,6 +73,9 @@ class Settings(BaseSettings):
     cors_origins: list[str] = Field(default_factory=list)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     device_timeout_s: float = Field(5.0, gt=0)
+    # Threads for the API's blocking work (store queries); default: the CPU count. More threads
+    # than cores only queue for the interpreter, and delay the job's thread behind them.
+    api_threads: int | None = Field(None, ge=1, le=256)
     mqtt: MqttSettings | None = None  # [mqtt]: publish job events for cell scheduling
 
     @classmethod

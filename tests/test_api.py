@@ -418,32 +418,33 @@ async def test_pause_resume_cancel_and_409_when_not_applicable(api):
         ]
 
 
-async def test_control_touches_the_engine_only_from_the_event_loop(api, monkeypatch):
-    """The engine, the runner's wake-up and the SSE notifier are asyncio objects: a call from the
-    threadpool (a sync route) can leave the store and the engine disagreeing (a job 'pausing'
-    forever while the engine is paused) or a waiter that never wakes."""
+async def test_control_touches_the_engine_only_from_its_own_loop(api, monkeypatch):
+    """The engine runs on the cell's loop thread, the SSE notifier's waiters on the API's loop:
+    asyncio objects touched from another thread (a sync route, the job's thread) can leave the
+    store and the engine disagreeing (a job 'pausing' forever while the engine is paused) or a
+    waiter that never wakes."""
     import threading
 
-    from service.jobs import CellRunner, Notifier
+    from service.jobs import Notifier
     from service.sequencer.engine import Engine
 
-    threads: list[tuple[str, int]] = []
+    threads: list[tuple[str, str]] = []
     for cls, name in (
         (Engine, "pause"),
         (Engine, "resume"),
         (Engine, "cancel"),
-        (CellRunner, "wake"),
-        (Notifier, "notify"),
+        (Notifier, "_notify"),
     ):
         original = getattr(cls, name)
 
         def spy(self, *a, __original=original, __name=name, **k):
-            threads.append((__name, threading.get_ident()))
+            threads.append((__name, threading.current_thread().name))
             return __original(self, *a, **k)
 
         monkeypatch.setattr(cls, name, spy)
-    loop_thread = threading.get_ident()
+    api_thread = threading.current_thread().name
     async with api() as (app, client):
+        cell_thread = f"cell-{app.state.ctx.settings.cell}"
         for _ in range(2):
             body = small_job(model="geometric", configurations={"planned": {"count": 20, "pool": 30}})
             jid = (await client.post("/v1/jobs", json=body)).json()["id"]
@@ -454,8 +455,10 @@ async def test_control_touches_the_engine_only_from_the_event_loop(api, monkeypa
             assert (await client.post(f"/v1/jobs/{jid}/cancel")).status_code == 200
             assert (await wait_for(client, jid, timeout_s=10))["state"] == "cancelled"
     called = {name for name, _ in threads}
-    assert {"pause", "resume", "cancel", "wake", "notify"} <= called
-    assert all(t == loop_thread for _, t in threads), sorted({n for n, t in threads if t != loop_thread})
+    assert {"pause", "resume", "cancel", "_notify"} <= called
+    want = {"pause": cell_thread, "resume": cell_thread, "cancel": cell_thread, "_notify": api_thread}
+    wrong = sorted({(n, t) for n, t in threads if t != want[n]})
+    assert not wrong, wrong
 
 
 # -- a job's data ------------------------------------------------------------------------------

@@ -3,11 +3,13 @@ the database. Nothing is created at import time."""
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import anyio.to_thread
 from fastapi import Depends, FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import PlainTextResponse, Response
@@ -21,6 +23,7 @@ from service.api.deps import Context, Reader
 from service.api.routes import exports, health, jobs, offline
 from service.devices import build_cell
 from service.jobs import CellRunner
+from service.loop_thread import LoopThread
 from service.metrics import Metrics
 from service.settings import Settings, check_safe
 from service.store import Store
@@ -70,6 +73,33 @@ class BodyLimit:
         await resp(scope, receive, send)
 
 
+class Measure:
+    """Count requests by method, route and status, and observe their latency (s)."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500  # what the server answers if the app raises before it starts a response
+
+        async def sending(msg: Message) -> None:
+            nonlocal status
+            if msg["type"] == "http.response.start":
+                status = msg["status"]
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, sending)
+        finally:
+            path = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.requests.labels(scope["method"], path, str(status)).inc()
+            self.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+
+
 def _host_of(header: str) -> str:
     """The host of a ``Host`` header, without the port; IPv6 literals lose their brackets."""
     if header.startswith("["):
@@ -114,30 +144,36 @@ def create_app(settings: Settings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads or os.cpu_count() or 2
         store = Store(settings.database_url)
         cell = build_cell(settings)
-        await cell.connect(settings.device_timeout_s)
-        publisher = None
-        if settings.mqtt is not None:
-            from service.mqtt import MqttPublisher
-
-            publisher = MqttPublisher(settings.mqtt, settings.cell, VERSION)
-            await publisher.start()
-        runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics, publisher)
-        app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
-        await runner.start()
-        if publisher is not None:
-            for job_id in runner.interrupted_at_start:
-                publisher.emit(
-                    job_id, "state", {"state": "interrupted", "reason": "the service stopped during the job"}
-                )
+        cell_loop = LoopThread(f"cell-{settings.cell}")  # the devices and the jobs live there
+        cell_loop.start()
         try:
-            yield
-        finally:
-            await runner.shutdown()
-            await cell.close(settings.device_timeout_s)
+            await cell_loop.run(cell.connect(settings.device_timeout_s))
+            publisher = None
+            if settings.mqtt is not None:
+                from service.mqtt import MqttPublisher
+
+                publisher = MqttPublisher(settings.mqtt, settings.cell, VERSION)
+                await publisher.start()
+            runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics, publisher)
+            app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
+            await cell_loop.run(runner.start())
             if publisher is not None:
-                await publisher.stop()
+                for job_id in runner.interrupted_at_start:
+                    publisher.emit(
+                        job_id, "state", {"state": "interrupted", "reason": "the service stopped during the job"}
+                    )
+            try:
+                yield
+            finally:
+                await runner.shutdown()
+                await cell_loop.run(cell.close(settings.device_timeout_s))
+                if publisher is not None:
+                    await publisher.stop()
+        finally:
+            cell_loop.stop()
             store.close()
 
     app = FastAPI(
@@ -163,16 +199,6 @@ def create_app(settings: Settings) -> FastAPI:
             metrics.up.labels(name).set(1.0 if dev.state.value in ("ready", "moving", "busy") else 0.0)
         return Response(metrics.render(), media_type="text/plain; version=0.0.4")
 
-    @app.middleware("http")
-    async def measure(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        metrics.requests.labels(request.method, path, str(response.status_code)).inc()
-        metrics.latency.labels(path).observe(time.perf_counter() - t0)
-        return response
-
     # The dashboard: static files shipped in the package, mounted last so /v1 and /metrics win.
     web = Path(__file__).resolve().parents[1] / "web"
     if (web / "index.html").is_file():
@@ -185,6 +211,7 @@ def create_app(settings: Settings) -> FastAPI:
             allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
         )
+    app.add_middleware(Measure, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(TrustedHost, allowed_hosts=settings.trusted_hosts)
     return app

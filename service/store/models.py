@@ -24,8 +24,8 @@ class Job(Base):
     cell: Mapped[str] = mapped_column(String(64), index=True)
     robot: Mapped[str] = mapped_column(String(64))
     state: Mapped[str] = mapped_column(String(16), index=True)
-    plan: Mapped[dict[str, Any]] = mapped_column(Json)
-    tasks: Mapped[list[Any] | None] = mapped_column(Json, nullable=True)
+    plan: Mapped[dict[str, Any]] = mapped_column(Json, deferred=True)  # can be big: loaded when asked for
+    tasks: Mapped[list[Any] | None] = mapped_column(Json, nullable=True, deferred=True)  # big: read by the runner only
     progress: Mapped[dict[str, Any]] = mapped_column(Json, default=dict)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     created_by: Mapped[str] = mapped_column(String(64))

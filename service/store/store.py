@@ -21,7 +21,7 @@ from alembic.config import Config
 from sqlalchemy import DateTime, bindparam, create_engine, event, func, select, text, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, sessionmaker, undefer
 
 from service.store.models import ACTIVE_STATES, Audit, Event, Job, Model, Point, Pose, Result
 
@@ -50,13 +50,14 @@ def _iso(t: datetime | None) -> str | None:
     return t.isoformat()
 
 
-def job_dict(j: Job) -> dict[str, Any]:
+def job_dict(j: Job, plan: bool = True) -> dict[str, Any]:
+    """A job as a dict; ``plan=False`` leaves the plan (a deferred column) unread, as None."""
     return {
         "id": j.id,
         "cell": j.cell,
         "robot": j.robot,
         "state": j.state,
-        "plan": j.plan,
+        "plan": j.plan if plan else None,
         "progress": j.progress or {},
         "error": j.error,
         "created_by": j.created_by,
@@ -94,7 +95,9 @@ class Store:
 
     def __init__(self, url: str, migrate: bool = True) -> None:
         self.url = url
-        self.engine: Engine = create_engine(url, pool_pre_ping=True, future=True)
+        self.engine: Engine = create_engine(
+            url, pool_pre_ping=not url.startswith("sqlite"), future=True
+        )  # a file needs no ping
         self.dialect = self.engine.dialect.name
         if self.dialect == "sqlite":
             event.listen(self.engine, "connect", _sqlite_pragmas)
@@ -177,10 +180,11 @@ class Store:
                 raise IdempotencyConflict(f"idempotency key {key!r} was used with a different body")
             return job_dict(j)
 
-    def get_job(self, job_id: str) -> dict[str, Any] | None:
+    def get_job(self, job_id: str, plan: bool = True) -> dict[str, Any] | None:
+        """The job, or None; ``plan=False``: without its plan (None), which can be large."""
         with self.session() as s:
-            j = s.get(Job, job_id)
-            return job_dict(j) if j else None
+            j = s.get(Job, job_id, options=[undefer(Job.plan)] if plan else None)
+            return job_dict(j, plan) if j else None
 
     def job_tasks(self, job_id: str) -> list[Any] | None:
         with self.session() as s:
@@ -188,17 +192,18 @@ class Store:
             return j.tasks if j else None
 
     def list_jobs(
-        self, state: str | None = None, cell: str | None = None, limit: int = 50, offset: int = 0
+        self, state: str | None = None, cell: str | None = None, limit: int = 50, offset: int = 0, plan: bool = True
     ) -> tuple[list[dict[str, Any]], int]:
+        """A page of jobs, newest first, and the count of all that match (plans as in :meth:`get_job`)."""
         with self.session() as s:
-            q = select(Job)
+            q = select(Job).options(undefer(Job.plan)) if plan else select(Job)
             if state:
                 q = q.where(Job.state == state)
             if cell:
                 q = q.where(Job.cell == cell)
             total = s.scalar(select(func.count()).select_from(q.subquery()))
             rows = s.scalars(q.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
-            return [job_dict(j) for j in rows], int(total or 0)
+            return [job_dict(j, plan) for j in rows], int(total or 0)
 
     def claim_next(self, cell: str) -> dict[str, Any] | None:
         """Atomically move the cell's oldest queued job to running; None if there is none, or if

@@ -64,11 +64,19 @@ def job_out(job: dict[str, Any]) -> JobOut:
     return JobOut(progress=progress, **{k: job[k] for k in JobOut.model_fields if k != "progress"})
 
 
-def _job(ctx: Ctx, job_id: str) -> dict[str, Any]:
-    job = ctx.store.get_job(job_id)
+def _job(ctx: Ctx, job_id: str, plan: bool = True) -> dict[str, Any]:
+    job = ctx.store.get_job(job_id, plan=plan)
     if job is None:
         raise Problem(404, f"no job {job_id!r}")
     return job
+
+
+def _out(ctx: Ctx, job: dict[str, Any]) -> JobOut:
+    """JobOut of a job read without its plan: the plan is read only if the progress has no total
+    yet (a job the runner has not resolved)."""
+    if job["plan"] is None and not (job.get("progress") or {}).get("total"):
+        job = ctx.store.get_job(job["id"]) or job
+    return job_out(job)
 
 
 def _non_finite(value: Any, where: str) -> str | None:
@@ -185,22 +193,22 @@ def list_jobs(
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> JobPage:
     """Jobs, newest first, optionally of one state."""
-    items, total = ctx.store.list_jobs(state=state.value if state else None, limit=limit, offset=offset)
-    return JobPage(items=[job_out(j) for j in items], total=total, limit=limit, offset=offset)
+    items, total = ctx.store.list_jobs(state=state.value if state else None, limit=limit, offset=offset, plan=False)
+    return JobPage(items=[_out(ctx, j) for j in items], total=total, limit=limit, offset=offset)
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=responses(404))
 def get_job(job_id: str, ctx: Ctx, _: Reader) -> JobOut:
     """State, progress (configuration and point out of their totals, ETA) and timestamps."""
-    return job_out(_job(ctx, job_id))
+    return _out(ctx, _job(ctx, job_id, plan=False))
 
 
 async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
     job = await run_in_threadpool(_job, ctx, job_id)
     held = ctx.runner.handles(job_id)
     ok = False
-    if held:  # on the event loop, where the engine runs
-        ok = ctx.runner.request(job_id, action)
+    if held:  # on the runner's loop, where the engine runs
+        ok = await ctx.runner.control(job_id, action)
     elif action == "cancel" and job["state"] == "queued":
         changed = await run_in_threadpool(
             ctx.store.set_state, job_id, "cancelled", reason=f"cancelled by {who}", only_from=["queued"]
@@ -250,7 +258,7 @@ def points(
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> PointPage:
     """Raw points as measured (every pass, including rejected ones), oldest first."""
-    _job(ctx, job_id)
+    _job(ctx, job_id, plan=False)
     items, total = ctx.store.points(job_id, limit, offset)
     return PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset)
 
@@ -258,14 +266,14 @@ def points(
 @router.get("/jobs/{job_id}/poses", response_model=PoseList, responses=responses(404))
 def poses(job_id: str, ctx: Ctx, _: Reader) -> PoseList:
     """Fitted {E} poses with their quality figures."""
-    _job(ctx, job_id)
+    _job(ctx, job_id, plan=False)
     return PoseList(items=[PoseOut(**p) for p in ctx.store.poses(job_id)])
 
 
 @router.get("/jobs/{job_id}/result", response_model=ResultOut, responses=responses(404))
 def result(job_id: str, ctx: Ctx, _: Reader) -> ResultOut:
     """The calibrated model and the ``arcpose.report/1`` document."""
-    _job(ctx, job_id)
+    _job(ctx, job_id, plan=False)
     r = ctx.store.result(job_id)
     if r is None:
         raise Problem(404, f"job {job_id!r} has no result (yet)")
@@ -288,7 +296,7 @@ def _report_dir(ctx: Ctx, job_id: str) -> Path:
 @router.get("/jobs/{job_id}/report", response_model=ReportIndex, responses=responses(404))
 def report(job_id: str, ctx: Ctx, _: Reader) -> ReportIndex:
     """The files of the job's report folder: report.json, the calibrated model, plots."""
-    _job(ctx, job_id)
+    _job(ctx, job_id, plan=False)
     folder = _report_dir(ctx, job_id)
     if not folder.is_dir():
         raise Problem(404, f"job {job_id!r} has no report (yet)")
@@ -303,7 +311,7 @@ def report(job_id: str, ctx: Ctx, _: Reader) -> ReportIndex:
 )
 def report_file(job_id: str, path: str, ctx: Ctx, _: Reader) -> FileResponse:
     """One file of the report folder (e.g. ``report.json``, ``plots/position_abs_validation.png``)."""
-    _job(ctx, job_id)
+    _job(ctx, job_id, plan=False)
     folder = _report_dir(ctx, job_id)
     target = (folder / path).resolve()
     if folder not in target.parents or not target.is_file():
@@ -330,7 +338,7 @@ async def events(
 ):
     """Server-Sent Events: state changes, points, poses and progress. Each event's id is the store's;
     reconnecting with ``Last-Event-ID`` replays what was missed. Ends when the job is over."""
-    await run_in_threadpool(_job, ctx, job_id)
+    await run_in_threadpool(_job, ctx, job_id, False)
     start = last_event_id if last_event_id is not None else (after or 0)
 
     async def stream():
