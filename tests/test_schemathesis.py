@@ -82,6 +82,11 @@ _TMP = Path(tempfile.mkdtemp(prefix="arcpose-schemathesis-"))
 APP = create_app(_settings(_TMP))
 schema = schemathesis.openapi.from_dict(APP.openapi())
 schema.app = APP
+# Every call sends AUTH (below). Left to itself, schemathesis also draws the Authorization header
+# as a parameter, negated in negative cases; AUTH then replaces the negated value, the request is
+# valid and answered 200, and the check reports "schema-violating request accepted" (ST201). The
+# auth checks (no token, a wrong token) send their own headers and are not affected.
+schema.config.generation.update(with_security_parameters=False)
 
 
 @schema.hook
