@@ -51,9 +51,7 @@ def model(theta: np.ndarray, dq: np.ndarray, rot0: np.ndarray) -> np.ndarray:
     """Points (B, m, 3) of the known-angle model at parameters theta (B, 7) = (dP in {E}, w, r)."""
     local = np.stack([np.cos(dq) - 1.0, np.sin(dq), np.zeros_like(dq)], axis=-1)
     rot = rot0 @ Rotation.from_rotvec(theta[:, 3:6]).as_matrix()
-    return (rot0 @ theta[:, :3, None])[:, None, :, 0] + theta[:, 6, None, None] * np.einsum(
-        "bij,bkj->bki", rot, local
-    )
+    return (rot0 @ theta[:, :3, None])[:, None, :, 0] + theta[:, 6, None, None] * np.einsum("bij,bkj->bki", rot, local)
 
 
 def crb(dq: np.ndarray, rot0: np.ndarray, radius: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -65,15 +63,11 @@ def crb(dq: np.ndarray, rot0: np.ndarray, radius: np.ndarray, h: float = 1e-6) -
     for j in range(7):
         step = np.zeros(7)
         step[j] = h
-        jac[:, :, j] = (model(theta0 + step, dq, rot0) - model(theta0 - step, dq, rot0)).reshape(b, -1) / (
-            2 * h
-        )
+        jac[:, :, j] = (model(theta0 + step, dq, rot0) - model(theta0 - step, dq, rot0)).reshape(b, -1) / (2 * h)
     return SIGMA**2 * np.linalg.inv(np.swapaxes(jac, 1, 2) @ jac)[:, :6, :6]
 
 
-def errors_in_e(
-    poses: np.ndarray, position: np.ndarray, rotation: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def errors_in_e(poses: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Origin error (B, 3) mm and rotation error (B, 3) rad, both in the true {E}'s axes."""
     rt = np.swapaxes(poses[:, :3, :3], 1, 2)
     dp = np.einsum("bij,bj->bi", rt, position - poses[:, :3, 3])
@@ -152,10 +146,7 @@ def main(argv: list[str]) -> int:
     for label, unit, c, m_, p_ in rows:
         print(f"{label:28}{c * unit:10.3f}{m_ * unit:10.3f}{p_ * unit:10.3f}{m_ / c:9.3f}{p_ / m_:10.3f}")
     print(f"Monte Carlo standard error of each RMS: about {100 * mc:.1f} %")
-    print(
-        f"ml's reported covariance / CRB (RMS): origin {rep_pos / crb_pos:.4f}, "
-        f"rotation {rep_rot / crb_rot:.4f}"
-    )
+    print(f"ml's reported covariance / CRB (RMS): origin {rep_pos / crb_pos:.4f}, rotation {rep_rot / crb_rot:.4f}")
     print(
         f"largest mean origin error component (bias): ml {res['ml']['bias'] * 1e3:.3f} um, "
         f"paper {res['paper']['bias'] * 1e3:.3f} um"
@@ -163,26 +154,15 @@ def main(argv: list[str]) -> int:
 
     sample = min(n, 200)
     gen = np.array(
-        [
-            generic_optimum(pts[i], dq[i], (paper.position[i], paper.rotation[i], paper.radius[i]))
-            for i in range(sample)
-        ]
+        [generic_optimum(pts[i], dq[i], (paper.position[i], paper.rotation[i], paper.radius[i])) for i in range(sample)]
     )
     gap = np.abs(gen - ml.position[:sample]).max()
-    print(
-        f"closed-form ml against scipy least_squares on {sample} sweeps: max origin difference {gap:.1e} mm"
-    )
+    print(f"closed-form ml against scipy least_squares on {sample} sweeps: max origin difference {gap:.1e} mm")
 
     goals = Goals()
+    print(goals.check("ml / CRB, origin RMS", res["ml"]["pos"] / crb_pos, "<= 1.1", res["ml"]["pos"] / crb_pos <= 1.1))
     print(
-        goals.check(
-            "ml / CRB, origin RMS", res["ml"]["pos"] / crb_pos, "<= 1.1", res["ml"]["pos"] / crb_pos <= 1.1
-        )
-    )
-    print(
-        goals.check(
-            "ml / CRB, rotation RMS", res["ml"]["rot"] / crb_rot, "<= 1.1", res["ml"]["rot"] / crb_rot <= 1.1
-        )
+        goals.check("ml / CRB, rotation RMS", res["ml"]["rot"] / crb_rot, "<= 1.1", res["ml"]["rot"] / crb_rot <= 1.1)
     )
     r_o = res["paper"]["pos"] / res["ml"]["pos"]
     print(goals.check("paper / ml, origin RMS", r_o, ">= 1.2", r_o >= 1.2))

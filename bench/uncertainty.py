@@ -90,11 +90,7 @@ def one_seed(seed: int) -> dict:
         z = wrap(res.values - truth[res.index], is_angle[res.index]) / res.sigma
         dropped = np.setdiff1d(np.arange(truth.size), res.index)
         # A dropped parameter must hold its true value, or the z-scores compare unlike things.
-        moved = [
-            parameter_names(nominal.n_joints)[k]
-            for k in dropped
-            if abs(truth[k] - nominal.vector()[k]) > 1e-12
-        ]
+        moved = [parameter_names(nominal.n_joints)[k] for k in dropped if abs(truth[k] - nominal.vector()[k]) > 1e-12]
         t_fit = forward(res.model, q_val)
         err = np.linalg.norm(t_fit[:, :3, 3] - t_val[:, :3, 3], axis=1)
         pred = predicted_position_rms(res, q_val)
@@ -139,8 +135,7 @@ def main(argv: list[str]) -> int:
             "validation error mean [um]": 1e3 * np.mean([r["err_mean"] for r in rs]),
             "validation error RMS [um]": 1e3 * np.sqrt(np.mean([r["err_rms"] ** 2 for r in rs])),
             "noise floor (mean predicted RMS) [um]": 1e3 * np.mean([r["floor"] for r in rs]),
-            "error mean / floor, pooled": np.mean([r["err_mean"] for r in rs])
-            / np.mean([r["floor"] for r in rs]),
+            "error mean / floor, pooled": np.mean([r["err_mean"] for r in rs]) / np.mean([r["floor"] for r in rs]),
             "error mean / floor, worst seed": ratio.max(),
             "error RMS / predicted RMS, pooled": np.sqrt(
                 np.mean([r["err_rms"] ** 2 for r in rs]) / np.mean([r["floor_rms"] ** 2 for r in rs])

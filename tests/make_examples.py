@@ -20,9 +20,7 @@ def main() -> None:
     true = simdata.perturbed(simdata.ha06(), rng)
     docs = {
         "ha06_sweeps.json": simdata.sweeps_document(true, simdata.configurations(rng, 56), rng, prefix="Q1"),
-        "ha06_validation.json": simdata.sweeps_document(
-            true, simdata.configurations(rng, 56), rng, prefix="Q2"
-        ),
+        "ha06_validation.json": simdata.sweeps_document(true, simdata.configurations(rng, 56), rng, prefix="Q2"),
     }
     docs["ha06_joints.json"] = {
         "format": "arcpose.joints/1",

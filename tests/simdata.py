@@ -230,8 +230,9 @@ def link_frames(robot: Robot, joints_deg) -> list[np.ndarray]:
     return out
 
 
-def gravity_torque(robot: Robot, joints_deg, joint: int, masses=HA06_MASSES, coms=HA06_COMS,
-                   payload=HA06_PAYLOAD) -> float:
+def gravity_torque(
+    robot: Robot, joints_deg, joint: int, masses=HA06_MASSES, coms=HA06_COMS, payload=HA06_PAYLOAD
+) -> float:
     """Gravity torque (N m) on ``joint`` (1-based): z_i . sum_j (r_j - o_i) x m_j g."""
     frames = link_frames(robot, joints_deg)
     bodies = [(m, f @ np.r_[c, 1.0]) for m, c, f in zip(masses, coms, frames[:-1], strict=True)]

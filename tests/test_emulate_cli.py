@@ -116,10 +116,7 @@ def test_unknown_emulator_is_a_clean_error(capsys):
 
 def test_measure_errors(capsys):
     t0 = time.monotonic()
-    assert (
-        cli_main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://127.0.0.1:1", "--timeout", "1"])
-        == 1
-    )
+    assert cli_main(["tracker", "measure", "--driver", "emscon", "--url", "tcp://127.0.0.1:1", "--timeout", "1"]) == 1
     assert time.monotonic() - t0 < 2.0
     err = capsys.readouterr().err
     assert err.startswith("arcpose: error: TrackerLinkLost: ") and err.count("\n") == 1
