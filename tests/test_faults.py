@@ -286,12 +286,6 @@ def test_modbus_link_lost_mid_move_leaves_the_robot_unverified_until_read_back()
     assert elapsed < 3.0 + 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: after a link lost mid-move, joints() marks the Modbus robot READY on one read while the "
-    "controller is still finishing the cut-off move (in_position is 0); the next move_joints then times out "
-    "waiting for an acknowledge",
-)
 def test_modbus_read_back_after_a_cut_move_does_not_report_ready_while_the_robot_still_moves():
     async def body(emu, proxy, robot):
         await _cut_mid_move(emu, proxy, robot)

@@ -437,9 +437,27 @@ class ModbusRobot:
             with contextlib.suppress(RobotError):
                 await with_timeout(self._check_fault(update_state=True), timeout_s, RobotTimeout, "Modbus fault")
         if self._state is RobotState.UNVERIFIED:
+            q = await with_timeout(self._verify(q), timeout_s, RobotTimeout, "Modbus read-back")
             self._unverified = False
             self._state = RobotState.READY
         return tuple(q)
+
+    async def _verify(self, q: list[float]) -> list[float]:
+        """After a link lost mid-move: a move whose handshake is still open (trigger set, not in
+        position) runs on with nobody watching, so stop it; then read until the joints stand
+        still (two reads ``poll_s`` apart within ``in_position_deg``). The joints then (deg)."""
+        hs = self.map.handshake
+        if await self._flag("trigger") and not await self._flag("in_position"):
+            log.warning("Modbus: the move cut off with the link is still running; stopping it")
+            await self._stop()
+            self._stop_requested = False
+        while True:
+            await asyncio.sleep(hs.poll_s)
+            again = await self.read("actual")
+            self._check_joints(again)
+            if max(abs(a - b) for a, b in zip(q, again, strict=True)) <= hs.in_position_deg:
+                return again
+            q = again
 
     async def move_joints(self, target_deg: Sequence[float], speed_deg_s: float, timeout_s: float) -> None:
         check_timeout(timeout_s)
