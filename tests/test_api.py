@@ -963,3 +963,22 @@ async def test_a_check_job_measures_against_a_stored_model_and_keeps_a_history(a
         assert len(history) == 2 and history[0]["job_id"] == check["id"]
         assert all(h["verdict"] == "still-good" and 0 < h["max_error_mm"] < 0.1 for h in history)
         await wait_idle(app)
+
+
+async def test_the_cell_loop_thread_ends_with_the_app(api):
+    """The devices and the runner live on a loop thread of the app's own: it runs a job while
+    the app serves, and it is gone (and the robot disconnected) once the lifespan ends."""
+    import threading
+
+    def cell_threads() -> list[str]:
+        return [t.name for t in threading.enumerate() if t.name.startswith("cell-")]
+
+    before = cell_threads()
+    async with api() as (app, client):
+        ctx = app.state.ctx
+        assert cell_threads() == [*before, f"cell-{ctx.settings.cell}"]
+        jid = (await client.post("/v1/jobs", json=small_job())).json()["id"]
+        assert (await wait_for(client, jid))["state"] == "succeeded"
+        robot = ctx.cell.robot
+    assert cell_threads() == before
+    assert robot.state.value == "disconnected"

@@ -360,7 +360,7 @@ def test_ur_proxy_fault_gives_typed_error_in_time_or_succeeds(ur_emulator, fault
 
     setup, expect = UR_FAULTS[fault]
     children = {p.pid for p in multiprocessing.active_children()}
-    value, outcome, elapsed, _ = run_checked(lambda: _ur_fault(ur_emulator, setup), limit_s=40.0)
+    value, outcome, elapsed, state = run_checked(lambda: _ur_fault(ur_emulator, setup), limit_s=40.0)
     assert {p.pid for p in multiprocessing.active_children()} <= children  # the worker process is gone
     FIGURES.append(("ur", fault, elapsed, 2.0, type(outcome).__name__ if outcome else "ok"))
     print(f"FAULT ur      {fault:22s} {elapsed:6.3f} s (timeout 2.0 s) -> {FIGURES[-1][-1]}")
@@ -369,11 +369,11 @@ def test_ur_proxy_fault_gives_typed_error_in_time_or_succeeds(ur_emulator, fault
     else:
         from drivers.errors import DeviceError
 
-        # Not deterministic (see docs/reliability.md, "Fault injection"): Disconnected within ms
-        # (as documented), RobotTimeout at the call's timeout, or now and then the last joints
-        # although no RTDE data came for longer than stale_s. Only no-hang and typed-if-raised hold
-        # every time, so only they are asserted; a strict xfail would be flaky.
-        assert outcome is None or isinstance(outcome, DeviceError), repr(outcome)
+        # Disconnected (no RTDE data for stale_s, or the sockets closed), or RobotTimeout when
+        # ur-rtde itself blocks while it reconnects; never the last joints served as new: no data
+        # came for longer than stale_s (see docs/reliability.md, "Fault injection", bug 4).
+        assert isinstance(outcome, DeviceError), f"joints() answered {value} from a stalled stream"
+        assert state is RobotState.DISCONNECTED, state  # not "ready" with a wedged worker behind it
     assert elapsed < 2.0 + 1.0
 
 

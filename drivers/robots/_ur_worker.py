@@ -119,13 +119,19 @@ class Worker:
             return "not connected"
         if not self.ctrl.isConnected() or not self.recv.isConnected():
             return "the RTDE connection to the controller was lost"
-        ts = float(self.recv.getTimestamp())
-        now = time.monotonic()
-        if ts != self.last_ts:
-            self.last_ts, self.last_ts_change = ts, now
-        elif now - self.last_ts_change > self.opts.get("stale_s", 0.5):
-            return f"no RTDE data from the controller for {now - self.last_ts_change:.2f} s"
+        self.track_data()
+        quiet = time.monotonic() - self.last_ts_change
+        if quiet > self.opts.get("stale_s", 0.5):
+            return f"no RTDE data from the controller for {quiet:.2f} s"
         return None
+
+    def track_data(self) -> None:
+        """Note when the RTDE timestamp last changed. Called every tick (5 ms), not only on a
+        request: looked at only then, the first look after a stall would see a change (the data
+        from before the stall) and take stale joints for fresh."""
+        ts = float(self.recv.getTimestamp())
+        if ts != self.last_ts:
+            self.last_ts, self.last_ts_change = ts, time.monotonic()
 
     def require_link(self) -> None:
         problem = self.link_problem()
@@ -242,6 +248,8 @@ class Worker:
             if hz > 0 and now - self.last_kick > 1.0 / (4.0 * hz) and self.ctrl.isConnected():
                 self.ctrl.kickWatchdog()
                 self.last_kick = now
+            if self.recv is not None:
+                self.track_data()
             if self.move is not None:
                 self.finish_move()
         except Exception as exc:

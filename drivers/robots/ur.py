@@ -63,6 +63,8 @@ class URSettings:
     ``in_position_deg``: largest per-joint difference between target and read-back for "done".
     ``stale_s``: RTDE data older than this means the link is lost.
     ``parent_timeout_s``: the worker stops a move when it hears nothing for this long.
+    ``answer_s``: a query (joints, state) the worker has not answered in this long means ur-rtde
+    is stuck in a call on a stalled link: the link counts as lost (``Disconnected``).
     ``flags``: ur-rtde ``RTDEControlInterface`` flags (default FLAG_UPLOAD_SCRIPT).
     """
 
@@ -76,13 +78,22 @@ class URSettings:
     in_position_deg: float = 0.05
     stale_s: float = 0.5
     parent_timeout_s: float = 1.0
+    answer_s: float = 1.0
     flags: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joint_limits_deg", validate_limits(self.joint_limits_deg))
         if len(self.joint_limits_deg) != 6:
             raise ValueError("a UR robot has 6 joints")
-        for name in ("rtde_frequency_hz", "max_speed_deg_s", "acceleration_deg_s2", "stop_accel_deg_s2"):
+        for name in (
+            "rtde_frequency_hz",
+            "max_speed_deg_s",
+            "acceleration_deg_s2",
+            "stop_accel_deg_s2",
+            "stale_s",
+            "parent_timeout_s",
+            "answer_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and above 0, got {v}")
@@ -284,7 +295,7 @@ class URRobot:
 
     async def joints(self, timeout_s: float) -> tuple[float, ...]:
         check_timeout(timeout_s)
-        q = await with_timeout(self._rpc("joints"), timeout_s, RobotTimeout, "UR joints")
+        q = await self._query("joints", timeout_s, "UR joints")
         self._joints = tuple(float(v) for v in q)
         if self._unverified:
             self._unverified = False
@@ -369,6 +380,25 @@ class URRobot:
             self._unverified = True
             await self._drop_worker()
 
+    async def _query(self, op: str, timeout_s: float, what: str) -> Any:
+        """A query the worker answers in milliseconds, unless ur-rtde is stuck in a call (it blocks
+        on a stalled RTDE link, e.g. kicking the watchdog): past ``answer_s`` the link counts as
+        lost and the worker is killed. The caller's own ``timeout_s`` (RobotTimeout) comes first
+        when it is shorter."""
+        answer_s = self.settings.answer_s
+        if timeout_s <= answer_s:
+            return await with_timeout(self._rpc(op), timeout_s, RobotTimeout, what)
+        try:
+            async with asyncio.timeout(answer_s):
+                return await self._rpc(op)
+        except TimeoutError as exc:
+            if isinstance(exc, RobotTimeout):  # the worker's own answer, not our wait
+                raise
+        if self._state is RobotState.MOVING:
+            self._unverified = True
+        await self._drop_worker()
+        raise Disconnected(f"{what}: the UR worker did not answer for {answer_s:g} s (a stalled RTDE link)")
+
     async def _rpc(self, op: str, **kw: Any) -> Any:
         if self._worker is None:
             raise Disconnected("robot is not connected")
@@ -414,7 +444,7 @@ class URRobot:
     async def refresh(self, timeout_s: float) -> RobotState:
         """Read the controller's state now (safety bits, joints) and return it."""
         check_timeout(timeout_s)
-        result = await with_timeout(self._rpc("state"), timeout_s, RobotTimeout, "UR state")
+        result = await self._query("state", timeout_s, "UR state")
         if self._state is not RobotState.MOVING:
             self._apply_state(result)
         return self._state
