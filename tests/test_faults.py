@@ -306,6 +306,9 @@ UR_FAULTS = {
     "single_bytes": (lambda p: p.down.set(slice_bytes=1, slice_gap_s=0.0), None),
     "reset_mid_frame": (lambda p: p.down.set(cut_after=100, cut="reset"), "error"),
     "truncate_then_stall": (lambda p: p.down.set(cut_after=100, cut="stall"), "error"),
+    "truncate_then_close": (lambda p: p.down.set(cut_after=100, cut="close"), "error"),
+    "slow_close": (lambda p: p.down.set(cut_after=100, cut="slow_close", slow_close_s=0.2), "error"),
+    "bandwidth_10Bps": (lambda p: p.down.set(bandwidth_bps=10), "error"),
 }
 
 
@@ -375,6 +378,56 @@ def test_ur_proxy_fault_gives_typed_error_in_time_or_succeeds(ur_emulator, fault
         assert isinstance(outcome, DeviceError), f"joints() answered {value} from a stalled stream"
         assert state is RobotState.DISCONNECTED, state  # not "ready" with a wedged worker behind it
     assert elapsed < 2.0 + 1.0
+
+
+@pytest.mark.parametrize("fault", ["reset_mid_frame", "truncate_then_stall"])
+def test_ur_proxy_fault_during_a_move_is_a_lost_link_and_leaves_the_position_unverified(ur_emulator, fault):
+    """The RTDE stream breaks while the robot moves: the move ends with a typed error within a
+    second or two (not at its own 20 s timeout), the driver is disconnected, and after the
+    reconnect it refuses to move until the position is read back."""
+    from robot_options import loopback_host
+
+    from drivers.errors import DeviceError, MotionRejected
+    from drivers.robots.ur import URRobot, URSettings
+
+    setup, _ = UR_FAULTS[fault]
+
+    async def scenario():
+        front = loopback_host()
+        proxies = [await FaultProxy(ur_emulator.host, p, host=front, port=p, lifetime_s=30).start() for p in UR_PORTS]
+        robot = URRobot(URSettings(front))
+        try:
+            await robot.connect(10.0)
+            start = await robot.joints(2.0)
+            target = [start[0] - 300 if start[0] > 0 else start[0] + 300, *start[1:]]
+            move = asyncio.create_task(robot.move_joints(target, 10, 20.0))  # 30 s of motion (7.5 s here)
+            await asyncio.sleep(0.3)
+            assert robot.state is RobotState.MOVING
+            setup(proxies[2])
+            t0 = time.monotonic()
+            with pytest.raises(DeviceError) as err:
+                await move
+            elapsed, state = time.monotonic() - t0, robot.state
+            for p in proxies:
+                p.clear()
+            await robot.connect(10.0)
+            after = robot.state
+            with pytest.raises(MotionRejected, match="unverified"):
+                await robot.move_joints(start, 30, 5.0)
+            await robot.joints(2.0)
+            return err.value, elapsed, state, after, robot.state
+        finally:
+            await robot.close(3.0)
+            for p in proxies:
+                await p.aclose()
+
+    error, elapsed, state, after, verified = run_checked(scenario, limit_s=60.0)
+    FIGURES.append(("ur", f"{fault}_mid_move", elapsed, 20.0, type(error).__name__))
+    print(f"FAULT ur      {fault + ' mid-move':22s} {elapsed:6.3f} s (move timeout 20 s) -> {type(error).__name__}")
+    assert elapsed < URSettings(loopback_host()).answer_s + 1.0
+    assert state is RobotState.DISCONNECTED
+    assert after is RobotState.UNVERIFIED
+    assert verified is RobotState.READY
 
 
 def test_proxy_is_loopback_only_and_stops_by_itself():

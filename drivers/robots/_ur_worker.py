@@ -83,7 +83,9 @@ class Worker:
                     if line.strip():
                         self.last_msg = time.monotonic()
                         req = json.loads(line)
-                        if req.get("op") != "ping":  # a heartbeat, no reply
+                        if req.get("op") == "ping":  # the parent's heartbeat: "I am not stuck"
+                            self.reply(req.get("id"), "pong")
+                        else:
                             self.handle(req)
                         if not self.running:
                             return

@@ -109,6 +109,7 @@ class _Worker:
         self._pending: dict[int, asyncio.Future] = {}
         self._next = 0
         self._tasks: list[asyncio.Task] = []
+        self.last_heard = 0.0  # loop time (s) of the worker's last line: it answers every ping
 
     @property
     def alive(self) -> bool:
@@ -124,12 +125,15 @@ class _Worker:
             stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.PIPE,
         )
+        self.last_heard = asyncio.get_running_loop().time()
         self._tasks = [asyncio.create_task(self._read()), asyncio.create_task(self._read_stderr())]
 
     async def _read(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None
         try:
+            loop = asyncio.get_running_loop()
             while line := await self.proc.stdout.readline():
+                self.last_heard = loop.time()
                 log.debug("ur worker <- %s", line.decode(errors="replace").rstrip())
                 try:
                     msg = json.loads(line)
@@ -173,7 +177,7 @@ class _Worker:
         raise _WorkerError(msg)
 
     def send_nowait(self, op: str) -> None:
-        """A fire-and-forget message (a heartbeat)."""
+        """A message whose answer nobody waits for (a heartbeat: the worker answers "pong")."""
         if self.alive and self.proc is not None and self.proc.stdin is not None:
             self._next += 1
             with contextlib.suppress(Exception):
@@ -353,12 +357,20 @@ class URRobot:
                 "move", target_deg=list(target), speed_deg_s=speed, accel_deg_s2=self.settings.acceleration_deg_s2
             )
         )
+        loop = asyncio.get_running_loop()
         try:
             while True:
                 done, _ = await asyncio.wait([move], timeout=POLL_S)
                 if done:
                     break
                 worker.send_nowait("ping")  # heartbeat: the worker stops the robot without it
+                quiet = loop.time() - worker.last_heard
+                if quiet > self.settings.answer_s + POLL_S:
+                    # No pong: ur-rtde is stuck in a call on a stalled link. Killing the worker
+                    # stops the watchdog kicks, and the controller's watchdog stops the robot.
+                    self._unverified = True
+                    await self._drop_worker()
+                    raise Disconnected(f"UR move: the worker did not answer for {quiet:.2f} s (a stalled RTDE link)")
             q = move.result()
         except BaseException:
             if not move.done():
