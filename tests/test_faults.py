@@ -430,6 +430,50 @@ def test_ur_proxy_fault_during_a_move_is_a_lost_link_and_leaves_the_position_unv
     assert verified is RobotState.READY
 
 
+@pytest.mark.parametrize("port", [29999, 30003])
+@pytest.mark.parametrize("fault", ["reset", "stall", "latency"])
+def test_ur_fault_on_the_dashboard_or_script_port_at_connect(ur_emulator, port, fault):
+    """ur-rtde talks to the dashboard (29999) and script (30003) ports while it connects: a fault
+    there gives a typed error within the connect timeout + 1 s, or a connection that works."""
+    from robot_options import loopback_host
+
+    from drivers.errors import DeviceError
+    from drivers.robots.ur import URRobot, URSettings
+
+    setting = {
+        "reset": {"cut_after": 10, "cut": "reset"},
+        "stall": {"cut_after": 10, "cut": "stall"},
+        "latency": {"latency_s": 0.05},
+    }[fault]
+
+    async def scenario():
+        front = loopback_host()
+        proxies = [await FaultProxy(ur_emulator.host, p, host=front, port=p, lifetime_s=30).start() for p in UR_PORTS]
+        proxies[UR_PORTS.index(port)].down.set(**setting)
+        robot = URRobot(URSettings(front))
+        t0 = time.monotonic()
+        try:
+            try:
+                await robot.connect(5.0)
+            except DeviceError as exc:
+                return exc, time.monotonic() - t0, robot.state
+            start = await robot.joints(2.0)
+            await robot.move_joints([start[0] + 5, *start[1:]], 30, 5.0)  # and it moves
+            return None, time.monotonic() - t0, robot.state
+        finally:
+            await robot.close(3.0)
+            for p in proxies:
+                await p.aclose()
+
+    error, elapsed, state = run_checked(scenario, limit_s=30.0)
+    print(f"FAULT ur      {port} {fault:8s} at connect {elapsed:6.3f} s -> {type(error).__name__ if error else 'ok'}")
+    if error is None:
+        assert state is RobotState.READY
+    else:
+        assert state is RobotState.DISCONNECTED
+        assert elapsed < 5.0 + 1.0
+
+
 def test_proxy_is_loopback_only_and_stops_by_itself():
     with pytest.raises(ValueError, match="loopback"):
         FaultProxy("192.0.2.1", 700)
