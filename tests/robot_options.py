@@ -20,6 +20,8 @@ joints, never move. The helpers below are imported by the test modules directly:
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import gc
 import itertools
 import multiprocessing
 import os
@@ -70,10 +72,18 @@ def _children() -> set[int]:
         return set()
 
 
-def run(coro, limit_s: float = 15.0):
-    """Run ``coro`` with a hard time limit; fail if tasks, threads or child processes outlive it."""
+def _fds() -> set[str]:
+    return set(os.listdir("/proc/self/fd"))
+
+
+def run(coro, limit_s: float = 15.0, check_fds: bool = False):
+    """Run ``coro`` with a hard time limit; fail if tasks, threads or child processes (and, with
+    ``check_fds``, file descriptors) outlive it."""
+    if check_fds:
+        gc.collect()
     threads_before = set(threading.enumerate())
     children_before = _children() | {p.pid for p in multiprocessing.active_children()}
+    fds_before = _fds() if check_fds else set()
 
     async def main():
         async with asyncio.timeout(limit_s):
@@ -95,4 +105,16 @@ def run(coro, limit_s: float = 15.0):
     while (procs := _children() - children_before) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert not procs, f"child processes left behind: {procs}"
+    while check_fds:
+        gc.collect()
+        fds = _fds() - fds_before
+        if not fds:
+            break
+        if time.monotonic() > deadline:
+            links = {}
+            for fd in fds:
+                with contextlib.suppress(OSError):
+                    links[fd] = os.readlink(f"/proc/self/fd/{fd}")
+            raise AssertionError(f"file descriptors left behind: {links}")
+        time.sleep(0.02)
     return result

@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import math
-import os
 import socket
-import threading
 import time
 from collections import Counter
 
 import pytest
+import robot_options
 from conftest_api import ADMIN, OPERATE, READ, TOKENS, bearer, small_job, wait_for
 from faultproxy import FaultProxy
 
@@ -60,43 +58,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd"))
-
-
 def run_checked(make_coro, limit_s: float = 20.0):
-    """Run a scenario in a fresh event loop; fail if a task, thread or fd outlives it."""
-    gc.collect()
-    threads0, fds0 = set(threading.enumerate()), _fds()
-
-    async def main():
-        async with asyncio.timeout(limit_s):
-            result = await make_coro()
-        me = asyncio.current_task()
-        deadline = time.monotonic() + 1.0
-        while (
-            left := {t for t in asyncio.all_tasks() if t is not me and not t.done()}
-        ) and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        assert not left, f"tasks left behind: {left}"
-        return result
-
-    result = asyncio.run(main())
-    deadline = time.monotonic() + 2.0
-    while True:
-        gc.collect()
-        threads = {t for t in set(threading.enumerate()) - threads0 if t.is_alive()}
-        fds = _fds() - fds0
-        if not threads and not fds:
-            break
-        if time.monotonic() > deadline:
-            links = {}
-            for fd in fds:
-                with contextlib.suppress(OSError):
-                    links[fd] = os.readlink(f"/proc/self/fd/{fd}")
-            raise AssertionError(f"leaked threads {threads} / fds {links}")
-        time.sleep(0.02)
-    return result
+    """Run a scenario in a fresh event loop; fail if a task, thread, child process or fd outlives it."""
+    return robot_options.run(make_coro(), limit_s, check_fds=True)
 
 
 # -- the drivers, each behind a proxy ---------------------------------------------------------------
