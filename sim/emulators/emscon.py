@@ -37,6 +37,7 @@ from collections.abc import Callable
 from drivers.errors import BeamBroken, MeasurementTimeout, NotReady
 from sim.cell import SimCell, make_sim_cell
 from sim.emulators import Faults
+from sim.emulators.sessions import Sessions
 from sim.tracker import SimTracker
 
 log = logging.getLogger("arcpose.sim.emscon")
@@ -124,31 +125,20 @@ class EmsconEmulator:
         self.host = ""
         self.port = 0
         self.connections = 0  # accepted so far
-        self._server: asyncio.AbstractServer | None = None
-        self._clients: set[asyncio.Task] = set()
-        self._writers: set[asyncio.StreamWriter] = set()
+        self._sessions = Sessions()
 
     @property
     def url(self) -> str:
         return f"tcp://{self.host}:{self.port}"
 
     async def start(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> EmsconEmulator:
-        self._server = await asyncio.start_server(self._client, host, port)
-        self.host, self.port = self._server.sockets[0].getsockname()[:2]
+        server = self._sessions.server = await asyncio.start_server(self._client, host, port)
+        self.host, self.port = server.sockets[0].getsockname()[:2]
         log.info("emscon emulator on %s", self.url)
         return self
 
     async def aclose(self) -> None:
-        if self._server is not None:
-            self._server.close()
-        for w in list(self._writers):
-            w.transport.abort()
-        for t in list(self._clients):
-            t.cancel()
-        await asyncio.gather(*self._clients, return_exceptions=True)
-        if self._server is not None:
-            await self._server.wait_closed()
-            self._server = None
+        await self._sessions.aclose()
 
     async def __aenter__(self) -> EmsconEmulator:
         return self
@@ -157,11 +147,12 @@ class EmsconEmulator:
         await self.aclose()
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        self._clients.add(task)
-        self._writers.add(writer)
         self.connections += 1
         units = {"length": 0, "angle": 0, "temperature": 0, "pressure": 0, "humidity": 0}  # metre, radian, C, mbar
+        with self._sessions.session(writer.transport.abort):
+            await self._serve(reader, writer, units)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, units: dict) -> None:
         try:
             while True:
                 head = await reader.readexactly(8)
@@ -189,10 +180,6 @@ class EmsconEmulator:
             pass
         except asyncio.CancelledError:
             pass  # shutting down: end quietly (asyncio's stream callback would log a cancelled task)
-        finally:
-            self._writers.discard(writer)
-            writer.transport.abort()
-            self._clients.discard(task)
 
     @staticmethod
     def _set_units(units: dict, params: bytes) -> int:

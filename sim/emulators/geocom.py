@@ -38,6 +38,7 @@ from drivers.errors import BeamBroken, MeasurementTimeout, NotReady
 from drivers.interfaces import Measurement
 from sim.cell import SimCell, make_sim_cell
 from sim.emulators import Faults
+from sim.emulators.sessions import Sessions
 from sim.tracker import SimTracker
 
 log = logging.getLogger("arcpose.sim.geocom")
@@ -74,9 +75,7 @@ class GeocomEmulator:
         self.connections = 0
         self.requests: list[bytes] = []  # every request line received, for tests
         self._distance: Measurement | Exception | None = None
-        self._server: asyncio.AbstractServer | None = None
-        self._tasks: set[asyncio.Task] = set()
-        self._closers: set[Callable[[], None]] = set()
+        self._sessions = Sessions()
         self._pty: tuple[int, int] | None = None
 
     @property
@@ -86,8 +85,8 @@ class GeocomEmulator:
     # -- transports ------------------------------------------------------------------------------
 
     async def start_tcp(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> GeocomEmulator:
-        self._server = await asyncio.start_server(self._tcp_client, host, port)
-        self.host, self.port = self._server.sockets[0].getsockname()[:2]
+        server = self._sessions.server = await asyncio.start_server(self._tcp_client, host, port)
+        self.host, self.port = server.sockets[0].getsockname()[:2]
         log.info("geocom emulator on %s", self.url)
         return self
 
@@ -144,9 +143,7 @@ class GeocomEmulator:
         def close() -> None:
             self._close_pty()
 
-        task = asyncio.get_running_loop().create_task(self._session(reader.readline, write, close))
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        self._sessions.spawn(self._session(reader.readline, write, close))
         log.info("geocom emulator on pty %s", self.pty_path)
         return self.pty_path
 
@@ -166,17 +163,8 @@ class GeocomEmulator:
                 pass
 
     async def aclose(self) -> None:
-        if self._server is not None:
-            self._server.close()
-        for close in list(self._closers):
-            close()
+        await self._sessions.aclose()
         self._close_pty()
-        for t in list(self._tasks):
-            t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-        if self._server is not None:
-            await self._server.wait_closed()
-            self._server = None
 
     async def __aenter__(self) -> GeocomEmulator:
         return self
@@ -192,9 +180,15 @@ class GeocomEmulator:
         write: Callable[[bytes], Awaitable[None]],
         close: Callable[[], None],
     ) -> None:
-        task = asyncio.current_task()
-        self._tasks.add(task)
-        self._closers.add(close)
+        with self._sessions.session(close):
+            await self._serve(readline, write, close)
+
+    async def _serve(
+        self,
+        readline: Callable[[], Awaitable[bytes]],
+        write: Callable[[bytes], Awaitable[None]],
+        close: Callable[[], None],
+    ) -> None:
         try:
             while True:
                 line = await readline()
@@ -212,10 +206,6 @@ class GeocomEmulator:
             pass
         except asyncio.CancelledError:
             pass  # shutting down: end quietly
-        finally:
-            self._closers.discard(close)
-            close()
-            self._tasks.discard(task)
 
     @staticmethod
     def _reply(trid: int, rc: int, *values: float, com_rc: int = 0) -> bytes:
