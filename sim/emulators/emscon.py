@@ -150,36 +150,33 @@ class EmsconEmulator:
         self.connections += 1
         units = {"length": 0, "angle": 0, "temperature": 0, "pressure": 0, "humidity": 0}  # metre, radian, C, mbar
         with self._sessions.session(writer.transport.abort):
-            await self._serve(reader, writer, units)
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, units: dict) -> None:
-        try:
-            while True:
-                head = await reader.readexactly(8)
-                size, dtype = struct.unpack("<ii", head)
-                if dtype != T_COMMAND or not 12 <= size <= 4096:
-                    log.warning("emscon emulator: bad client packet (size %d, type %d); closing", size, dtype)
-                    return
-                body = await reader.readexactly(size - 8)
-                (command,) = struct.unpack_from("<i", body)
-                params = body[4:]
-                if command == C_START_MEAS:
-                    if not await self._measure(writer, units):
+            try:
+                while True:
+                    head = await reader.readexactly(8)
+                    size, dtype = struct.unpack("<ii", head)
+                    if dtype != T_COMMAND or not 12 <= size <= 4096:
+                        log.warning("emscon emulator: bad client packet (size %d, type %d); closing", size, dtype)
                         return
-                elif command == C_SET_UNITS:
-                    writer.write(command_answer(command, self._set_units(units, params)))
-                elif command == C_SET_CSTYPE:
-                    ok = len(params) == 4 and struct.unpack("<i", params)[0] == 0  # ES_CS_RHR only
-                    writer.write(command_answer(command, RS_OK if ok else RS_NOT_IMPLEMENTED))
-                elif command in (C_INITIALIZE, C_STOP_MEAS):
-                    writer.write(command_answer(command))
-                else:
-                    writer.write(command_answer(command, RS_NOT_IMPLEMENTED))
-                await writer.drain()
-        except (asyncio.IncompleteReadError, ConnectionError, OSError):
-            pass
-        except asyncio.CancelledError:
-            pass  # shutting down: end quietly (asyncio's stream callback would log a cancelled task)
+                    body = await reader.readexactly(size - 8)
+                    (command,) = struct.unpack_from("<i", body)
+                    params = body[4:]
+                    if command == C_START_MEAS:
+                        if not await self._measure(writer, units):
+                            return
+                    elif command == C_SET_UNITS:
+                        writer.write(command_answer(command, self._set_units(units, params)))
+                    elif command == C_SET_CSTYPE:
+                        ok = len(params) == 4 and struct.unpack("<i", params)[0] == 0  # ES_CS_RHR only
+                        writer.write(command_answer(command, RS_OK if ok else RS_NOT_IMPLEMENTED))
+                    elif command in (C_INITIALIZE, C_STOP_MEAS):
+                        writer.write(command_answer(command))
+                    else:
+                        writer.write(command_answer(command, RS_NOT_IMPLEMENTED))
+                    await writer.drain()
+            except (asyncio.IncompleteReadError, ConnectionError, OSError):
+                pass
+            except asyncio.CancelledError:
+                pass  # shutting down: end quietly (asyncio's stream callback would log a cancelled task)
 
     @staticmethod
     def _set_units(units: dict, params: bytes) -> int:

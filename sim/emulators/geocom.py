@@ -181,31 +181,23 @@ class GeocomEmulator:
         close: Callable[[], None],
     ) -> None:
         with self._sessions.session(close):
-            await self._serve(readline, write, close)
-
-    async def _serve(
-        self,
-        readline: Callable[[], Awaitable[bytes]],
-        write: Callable[[bytes], Awaitable[None]],
-        close: Callable[[], None],
-    ) -> None:
-        try:
-            while True:
-                line = await readline()
-                if not line:
-                    return
-                line = line.strip(b"\r\n")
-                if not line:
-                    continue  # a leading LF (buffer clear) or a blank line
-                self.requests.append(line)
-                reply = await self._handle(line, close)
-                if reply is None:
-                    return  # dropped
-                await write(reply)
-        except (ConnectionError, OSError):
-            pass
-        except asyncio.CancelledError:
-            pass  # shutting down: end quietly
+            try:
+                while True:
+                    line = await readline()
+                    if not line:
+                        return
+                    line = line.strip(b"\r\n")
+                    if not line:
+                        continue  # a leading LF (buffer clear) or a blank line
+                    self.requests.append(line)
+                    reply = await self._handle(line, close)
+                    if reply is None:
+                        return  # dropped
+                    await write(reply)
+            except (ConnectionError, OSError):
+                pass
+            except asyncio.CancelledError:
+                pass  # shutting down: end quietly
 
     @staticmethod
     def _reply(trid: int, rc: int, *values: float, com_rc: int = 0) -> bytes:
