@@ -244,8 +244,8 @@ def test_timeout_stops_the_robot():
     async def scenario():
         async with Cell(rtf=1.0) as c:
             t = time.monotonic()
-            with pytest.raises(RobotTimeout):
-                await c.robot.move_joints([90, 0, 0, 0, 0, 0], 60, 0.3)
+            with pytest.raises(RobotTimeout):  # a 9 s move: even a stalled machine cannot finish it in time
+                await c.robot.move_joints([90, 0, 0, 0, 0, 0], 10, 0.3)
             assert time.monotonic() - t < 0.3 + 1
             assert c.emu.stats["stops"] == 1
             await asyncio.sleep(0.05)
