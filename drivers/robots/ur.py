@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 UR_JOINT_LIMITS_DEG = ((-360.0, 360.0),) * 6  # the controller's range on every joint of a CB3 / e-Series arm
 STOP_GRACE_S = 0.5  # how long a stop after a timeout or cancellation may take before the worker dies
 POLL_S = 0.05  # state polls (and heartbeats to the worker) during a move
+GRACE_S = 0.02  # before calling the worker stuck: time for replies already in the pipe to be read
 
 
 @dataclass(frozen=True)
@@ -364,6 +365,8 @@ class URRobot:
                 if done:
                     break
                 worker.send_nowait("ping")  # heartbeat: the worker stops the robot without it
+                if loop.time() - worker.last_heard > self.settings.answer_s + POLL_S:
+                    await asyncio.sleep(GRACE_S)  # a pong this loop had not read yet (it was busy)
                 quiet = loop.time() - worker.last_heard
                 if quiet > self.settings.answer_s + POLL_S:
                     # No pong: ur-rtde is stuck in a call on a stalled link. Killing the worker
@@ -400,12 +403,17 @@ class URRobot:
         answer_s = self.settings.answer_s
         if timeout_s <= answer_s:
             return await with_timeout(self._rpc(op), timeout_s, RobotTimeout, what)
+        rpc = asyncio.ensure_future(self._rpc(op))
         try:
-            async with asyncio.timeout(answer_s):
-                return await self._rpc(op)
-        except TimeoutError as exc:
-            if isinstance(exc, RobotTimeout):  # the worker's own answer, not our wait
-                raise
+            if not (await asyncio.wait({rpc}, timeout=answer_s))[0]:
+                await asyncio.sleep(GRACE_S)  # an answer this loop had not read yet (it was busy)
+            if rpc.done():
+                return rpc.result()
+        finally:
+            if not rpc.done():
+                rpc.cancel()
+                with contextlib.suppress(BaseException):
+                    await rpc
         if self._state is RobotState.MOVING:
             self._unverified = True
         await self._drop_worker()

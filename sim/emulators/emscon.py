@@ -132,8 +132,7 @@ class EmsconEmulator:
         return f"tcp://{self.host}:{self.port}"
 
     async def start(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> EmsconEmulator:
-        server = self._sessions.server = await asyncio.start_server(self._client, host, port)
-        self.host, self.port = server.sockets[0].getsockname()[:2]
+        self.host, self.port = await self._sessions.listen(self._client, host, port)
         log.info("emscon emulator on %s", self.url)
         return self
 

@@ -85,8 +85,7 @@ class GeocomEmulator:
     # -- transports ------------------------------------------------------------------------------
 
     async def start_tcp(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> GeocomEmulator:
-        server = self._sessions.server = await asyncio.start_server(self._tcp_client, host, port)
-        self.host, self.port = server.sockets[0].getsockname()[:2]
+        self.host, self.port = await self._sessions.listen(self._tcp_client, host, port)
         log.info("geocom emulator on %s", self.url)
         return self
 

@@ -16,6 +16,12 @@ class Sessions:
         self._tasks: set[asyncio.Task] = set()
         self._closers: set[Callable[[], None]] = set()
 
+    async def listen(self, client: Callable[..., Coroutine[Any, Any, None]], host: str, port: int) -> tuple[str, int]:
+        """Serve TCP on ``host``:``port`` (0: a free port) with ``client(reader, writer)`` per
+        connection; the address it listens on."""
+        self.server = await asyncio.start_server(client, host, port)
+        return self.server.sockets[0].getsockname()[:2]
+
     @contextlib.contextmanager
     def session(self, close: Callable[[], None]) -> Iterator[None]:
         """Around the body of a session task: ``close`` cuts its link, at the end or on aclose()."""

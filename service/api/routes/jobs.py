@@ -71,12 +71,10 @@ def _job(ctx: Ctx, job_id: str, plan: bool = True) -> dict[str, Any]:
     return job
 
 
-def _out(ctx: Ctx, job: dict[str, Any]) -> JobOut:
-    """JobOut of a job read without its plan: the plan is read only if the progress has no total
-    yet (a job the runner has not resolved)."""
-    if job["plan"] is None and not (job.get("progress") or {}).get("total"):
-        job = ctx.store.get_job(job["id"]) or job
-    return job_out(job)
+def _needs_plan(job: dict[str, Any]) -> bool:
+    """Whether JobOut of a job read without its plan needs the plan after all: its progress has
+    no total yet (the runner has not resolved it)."""
+    return job["plan"] is None and not (job.get("progress") or {}).get("total")
 
 
 def _non_finite(value: Any, where: str) -> str | None:
@@ -193,14 +191,18 @@ def list_jobs(
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> JobPage:
     """Jobs, newest first, optionally of one state."""
-    items, total = ctx.store.list_jobs(state=state.value if state else None, limit=limit, offset=offset, plan=False)
-    return JobPage(items=[_out(ctx, j) for j in items], total=total, limit=limit, offset=offset)
+    query = {"state": state.value if state else None, "limit": limit, "offset": offset}
+    items, total = ctx.store.list_jobs(**query, plan=False)
+    if any(_needs_plan(j) for j in items):  # queued jobs on the page: read it once more, with plans
+        items, total = ctx.store.list_jobs(**query)
+    return JobPage(items=[job_out(j) for j in items], total=total, limit=limit, offset=offset)
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=responses(404))
 def get_job(job_id: str, ctx: Ctx, _: Reader) -> JobOut:
     """State, progress (configuration and point out of their totals, ETA) and timestamps."""
-    return _out(ctx, _job(ctx, job_id, plan=False))
+    job = _job(ctx, job_id, plan=False)
+    return job_out(_job(ctx, job_id) if _needs_plan(job) else job)
 
 
 async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
