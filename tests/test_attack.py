@@ -278,6 +278,24 @@ def test_no_body_is_read_before_the_token_is_checked(live_server) -> None:
         assert answer.startswith(b"HTTP/1.1 401"), answer[:200]
 
 
+async def test_a_large_body_is_parsed_in_a_lower_priority_process_and_its_unknown_field_named() -> None:
+    """Above ``INLINE_BYTES`` the parse runs in the parser process, niced below the API's process
+    (the interpreter lock and the CPU stay with pause, cancel and health); its refusal still names
+    the unknown field."""
+    import os
+
+    from service.api import body as bodies
+    from service.api.routes.jobs import JobBody
+
+    raw = b'{"robot": "ha06", "configurations": {"planned": {"count": 8}}, "x": [' + b",".join([b"1"] * 700_000) + b"]}"
+    assert len(raw) > bodies.INLINE_BYTES
+    ok, errors = await bodies.parse_off_loop(bodies._target(JobBody), raw)
+    assert not ok and any(loc == ("x",) for loc, _, _ in errors), errors
+    pool = bodies._process_pool()
+    child, own = await asyncio.wrap_future(pool.submit(os.nice, 0)), os.nice(0)
+    assert child > own or own == 19, (child, own)  # strictly lower priority (19 is the floor)
+
+
 # -- isolation ----------------------------------------------------------------------------------
 async def test_idempotency_keys_are_per_caller_and_per_cell_and_never_empty(api_settings) -> None:
     one = api_settings(tokens=TOKENS)

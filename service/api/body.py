@@ -6,7 +6,8 @@ is parsed and validated by pydantic from the raw bytes: unknown fields are refus
 parser's limit is a 422. Bodies up to ``INLINE_BYTES`` are parsed in a worker thread; larger ones
 in a worker process, so that a 16 MiB body holds neither the event loop nor the interpreter lock
 of the process that serves pause, cancel and health (a parse in C holds the lock for as long as
-it runs: about 1 s for 16 MB).
+it runs: about 1 s for 16 MB). The worker runs at a lower CPU priority (``PARSER_NICE``): on a
+loaded machine a stream of large bodies waits for the CPU, not the API's controls.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import importlib
 import multiprocessing
+import os
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -28,6 +30,7 @@ from pydantic import BaseModel, TypeAdapter, ValidationError
 from service.api.problems import Problem
 
 INLINE_BYTES = 1 << 20  # bodies up to 1 MiB are parsed in a thread of the API's process
+PARSER_NICE = 10  # the parser process yields the CPU to the API's process (pause, cancel, health) and the job
 MAX_ERRORS = 20  # validation errors reported per request
 ANY_OBJECT = "json"  # the target of JsonBody(): a JSON object of any content
 
@@ -74,7 +77,12 @@ def _process_pool() -> ProcessPoolExecutor:
     global _pool
     with _pool_lock:
         if _pool is None:
-            _pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            _pool = ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=os.nice,
+                initargs=(PARSER_NICE,),
+            )
         return _pool
 
 
