@@ -67,8 +67,9 @@ def load(path: str | Path, parse):
         raise FileInputError(path, exc.where, exc.message) from None
 
 
-def write_json(path: str | Path, obj: Any) -> None:
-    """Write JSON atomically (temporary file, then rename), so no partial file is ever left."""
+def write_text(path: str | Path, text: str, newline: str | None = None) -> None:
+    """Write text atomically (temporary file, then rename), so no partial file is ever left; the file
+    gets the mode the umask gives a new file. ``newline=""`` keeps the text's own line endings."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -76,13 +77,17 @@ def write_json(path: str | Path, obj: Any) -> None:
     os.umask(umask)
     os.fchmod(fd, 0o666 & ~umask)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=1, allow_nan=False)
-            f.write("\n")
+        with os.fdopen(fd, "w", encoding="utf-8", newline=newline) as f:
+            f.write(text)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write JSON atomically (:func:`write_text`); NaN and infinities are refused."""
+    write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
 
 
 def _format(d: Any, expected: str) -> None:

@@ -6,6 +6,7 @@ measuring" check, fails these tests (the rest of the suite never reaches either 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import re
 
@@ -270,3 +271,78 @@ def test_a_beam_break_is_counted_and_reported_exactly_then_measured_again() -> N
         {"sweep": "Q1-001", "point": 1, "attempt": 0, "error": "BeamBroken: beam broken at call 2"},
         {"sweep": "Q1-001", "point": 1, "attempt": 1, "error": "BeamBroken: beam broken at call 3"},
     ]
+
+
+async def _until(pred, what: str, limit_s: float = 20.0) -> None:
+    """Yield to the engine until ``pred()`` holds (a real-time bound: the sim's clock is simulated)."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + limit_s
+    while not pred():
+        assert loop.time() < end, f"timed out waiting for {what}"
+        await asyncio.sleep(0.001)
+
+
+def test_each_protective_stop_pauses_with_its_reason_is_counted_and_restarts_the_sweep_on_resume() -> None:
+    eng, cell, sink = _engine(_sweep(3))
+    cell.robot.inject_protective_stop(2)  # the second move: the sweep's second point
+    cell.robot.inject_protective_stop(5)  # after the restart (point 0 is move 3, point 1 move 4): point 2
+
+    async def run() -> object:
+        task = asyncio.ensure_future(eng.run())
+        for n, move in enumerate((2, 5), start=1):
+            await _until(lambda: eng.state == JobState.PAUSED, f"the pause after protective stop {n}")
+            assert eng.reason == f"protective stop: protective stop during move {move}"
+            assert eng.counters["protective_stops"] == n
+            cell.robot.reset_protective_stop()
+            assert eng.resume()
+        return await task
+
+    res = asyncio.run(run())
+    assert res.state == JobState.SUCCEEDED, res.error
+    assert res.counters["protective_stops"] == 2
+    assert [d for k, d in sink.events if k == "protective_stop"] == [
+        {"sweep": "Q1-001", "point": 1, "error": "protective stop during move 2"},
+        {"sweep": "Q1-001", "point": 2, "error": "protective stop during move 5"},
+    ]
+    # The sweep starts again from its approach each time: its first point is measured in each pass.
+    points = [(d["point"], d["pass"]) for k, d in sink.events if k == "point"]
+    assert points == [(0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3)], points
+
+
+class NonFinite:
+    """Makes the tracker's next ``times`` measurements NaN in x."""
+
+    def __init__(self, cell, times: int) -> None:
+        self.left = times
+        self._measure = cell.tracker.measure
+        cell.tracker.measure = self.measure
+
+    async def measure(self, timeout_s):
+        m = await self._measure(timeout_s)
+        if self.left > 0:
+            self.left -= 1
+            m = dataclasses.replace(m, xyz_mm=(math.nan, *m.xyz_mm[1:]))
+        return m
+
+
+def test_a_non_finite_measurement_is_rejected_by_name_and_fails_the_point_after_the_retries() -> None:
+    eng, cell, sink = _engine(_sweep(3), measure_retries=1, sweep_retries=0)
+    NonFinite(cell, times=2)  # both tries of the first point
+    res = asyncio.run(eng.run())
+    assert res.skipped == ["Q1-001"]
+    assert [d for k, d in sink.events if k == "rejected_point"] == [
+        {"sweep": "Q1-001", "point": 0, "reason": "non-finite measurement"}
+    ] * 2
+    assert res.counters["rejected_points"] == 2
+    said = [d["reason"] for k, d in sink.events if k == "skipped"]
+    assert said and "point 0 not measured after 2 tries (non-finite measurement)" in said[0], said
+
+
+def test_each_point_carries_what_the_instrument_said_besides_its_position() -> None:
+    eng, cell, sink = _engine(_sweep(3))
+    res = asyncio.run(eng.run())
+    assert res.state == JobState.SUCCEEDED, res.error
+    points = [d for k, d in sink.events if k == "point"]
+    assert len(points) == 3
+    for p in points:
+        assert p["sigma_mm"] > 0 and math.isfinite(p["sigma_mm"]), p

@@ -16,9 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,23 +29,6 @@ if TYPE_CHECKING:
     from metrology.uncertainty import ParameterCovariance
 
 EXIT_RECALIBRATE = 3
-
-
-def write_text(path: str | Path, text: str) -> None:
-    """Write text atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _sim_cell(args: argparse.Namespace, model: RobotModel):
@@ -196,7 +177,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     if args.output:
-        write_text(args.output, text)
+        formats.write_text(args.output, text)
         if args.to == "accuracy-map":
             accuracy_map_png(json.loads(text), Path(args.output).with_suffix(".png"))
         print(f"wrote {args.output} ({args.to})")

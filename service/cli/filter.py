@@ -108,7 +108,7 @@ def cmd_filter(args: argparse.Namespace) -> int:
 
     from metrology.robot import model_from_dict
     from service.app import filtering
-    from service.formats import load, write_json
+    from service.formats import load, write_json, write_text
     from service.programs import ProgramError
 
     try:
@@ -188,7 +188,7 @@ def cmd_filter(args: argparse.Namespace) -> int:
     if args.output:
         outputs = _outputs(args.program, args.output, out.files or {args.program: out.text}, opt)
         for name, body in outputs.items():
-            _write_text(name, body)
+            write_text(name, body, newline="")
         written = list(outputs)
     else:
         sys.stdout.write(out.text)
@@ -254,17 +254,6 @@ def _outputs(program: str, output: str, files: dict[str, str], opt) -> dict[str,
             raise InputError("-o", f"writing {target} would overwrite an input file: choose another output name")
         result[str(target)] = body
     return result
-
-
-def _write_text(path: str, text: str) -> None:
-    import os
-    import tempfile
-
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".arcpose-")
-    with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def register(subparsers) -> None:

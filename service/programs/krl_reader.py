@@ -6,6 +6,7 @@ motion arguments; Status and Turn as written; and the numbers of Cartesian (mm, 
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -138,36 +139,34 @@ class Decl:
     agg: Agg
 
 
-def cartesian_target(f: KrlFile, agg: Agg, constant: bool = False) -> tuple[np.ndarray, list[float]] | None:
-    """The pose (4x4, mm) and [A, B, C] (deg) of an aggregate; None when a component is an expression (an
-    error where only constants may stand: ``constant``, a declaration's initial value)."""
-    vals = [agg.number(k) for k in CART]
-    if any(k not in agg.items for k in CART):
-        raise f.error(agg.start, "expected X, Y, Z, A, B, C in the target")
+def _numbers(f: KrlFile, agg: Agg, keys: Sequence[str], what: str, constant: bool) -> list[float] | None:
+    """The values of ``keys`` in an aggregate, all finite; None when one is an expression (an error where only
+    constants may stand: ``constant``, a declaration's initial value)."""
+    if any(k not in agg.items for k in keys):
+        raise f.error(agg.start, f"expected {', '.join(keys)} in the {what}")
+    vals = [agg.number(k) for k in keys]
     if any(v is None for v in vals):
         if constant:
-            k = next(k for k, v in zip(CART, vals, strict=True) if v is None)
+            k = next(k for k, v in zip(keys, vals, strict=True) if v is None)
             raise f.error(agg.items[k].start, f"expected a number for {k}, got {agg.items[k].text!r}"[:200])
         return None
     if not np.all(np.isfinite(vals)):
         raise f.error(agg.start, "expected finite numbers")
-    return frame_from(vals[:3], vals[5:2:-1]), vals[3:]
+    return vals  # type: ignore[return-value]
+
+
+def cartesian_target(f: KrlFile, agg: Agg, constant: bool = False) -> tuple[np.ndarray, list[float]] | None:
+    """The pose (4x4, mm) and [A, B, C] (deg) of an aggregate; None when a component is an expression (an
+    error where only constants may stand: ``constant``, a declaration's initial value)."""
+    vals = _numbers(f, agg, CART, "target", constant)
+    return None if vals is None else (frame_from(vals[:3], vals[5:2:-1]), vals[3:])
 
 
 def axis_target(f: KrlFile, agg: Agg, n: int, constant: bool = False) -> np.ndarray | None:
     """The first ``n`` axes (rad) of an axis target (deg); None when one is an expression (an error where only
     constants may stand: ``constant``)."""
-    if any(k not in agg.items for k in AXES[:n]):
-        raise f.error(agg.start, f"expected {', '.join(AXES[:n])} in the axis target")
-    vals = [agg.number(k) for k in AXES[:n]]
-    if any(v is None for v in vals):
-        if constant:
-            k = next(k for k, v in zip(AXES, vals, strict=False) if v is None)
-            raise f.error(agg.items[k].start, f"expected a number for {k}, got {agg.items[k].text!r}"[:200])
-        return None
-    if not np.all(np.isfinite(vals)):
-        raise f.error(agg.start, "expected finite joint angles")
-    return np.radians(vals)
+    vals = _numbers(f, agg, AXES[:n], "axis target", constant)
+    return None if vals is None else np.radians(vals)
 
 
 def split_args(f: KrlFile, start: int, end: int) -> list[tuple[int, int]]:

@@ -29,6 +29,7 @@ an inline jointtarget (deg) with the point's external axes; ``MoveC`` cannot bec
 from __future__ import annotations
 
 import re
+from functools import partial
 
 import numpy as np
 
@@ -181,23 +182,12 @@ def parse(
             if point.kind != want_kind:
                 raise r.error(hs, f"expected a {want_kind} for {m.group(1)}, got a {point.kind}")
             extra = {"node": point.node, "name_span": (m.start(), m.end()), "head_span": (hs, he), "decl": point.name}
-            label = point.name or head[:40]
+            span = (point.node.start, point.node.end)
+            target = partial(Target, len(targets), point.name or head[:40], m.group(1), hline, hcol, span)
             if point.kind == "jointtarget":
                 if not seen_pose and start_joints is None:
                     start_joints = point.values["joints"]
-                targets.append(
-                    Target(
-                        len(targets),
-                        label,
-                        m.group(1),
-                        hline,
-                        hcol,
-                        (point.node.start, point.node.end),
-                        "joints",
-                        joints=point.values["joints"],
-                        extra=extra,
-                    )
-                )
+                targets.append(target("joints", joints=point.values["joints"], extra=extra))
                 continue
             seen_pose = True
             frame = _lookup(r, wobjs, frames, wobj_name, "wobjdata", m.start(), "--frame")
@@ -212,21 +202,7 @@ def parse(
             extra["conf_check"] = conf_on[instr]
             extra["extax"] = text[point.node.items[3].start : point.node.items[3].end]
             extra["point"] = k if instr == "movec" else None
-            targets.append(
-                Target(
-                    len(targets),
-                    label,
-                    m.group(1),
-                    hline,
-                    hcol,
-                    (point.node.start, point.node.end),
-                    "pose",
-                    pose(v["trans"], v["rot"]),
-                    frame,
-                    tool,
-                    extra=extra,
-                )
-            )
+            targets.append(target("pose", pose(v["trans"], v["rot"]), frame, tool, extra=extra))
     return Program(path, text, "rapid", targets, computed, "conf", start_joints, scheme="abb")
 
 

@@ -174,35 +174,30 @@ def boolean(r: Reader, node: Node) -> bool | None:
     return {"TRUE": True, "FALSE": False}.get(t)
 
 
-def split_args(r: Reader, start: int, end: int) -> list[tuple[int, int]]:
-    """Spans of the comma-separated arguments in [start, end) (brackets skipped)."""
-    out, depth, s = [], [], start
+def _top_level(r: Reader, start: int, end: int, sep: str) -> list[int]:
+    """Positions of ``sep`` in [start, end) outside brackets."""
+    out, depth = [], []
     for i in range(start, end):
         ch = r.m[i]
         if ch in OPENERS:
             depth.append(OPENERS[ch])
         elif depth and ch == depth[-1]:
             depth.pop()
-        elif ch == "," and not depth:
-            out.append((s, i))
-            s = i + 1
-    out.append((s, end))
+        elif ch == sep and not depth:
+            out.append(i)
     return out
+
+
+def split_args(r: Reader, start: int, end: int) -> list[tuple[int, int]]:
+    """Spans of the comma-separated arguments in [start, end) (brackets skipped)."""
+    cuts = _top_level(r, start, end, ",")
+    return list(zip([start] + [c + 1 for c in cuts], cuts + [end], strict=True))
 
 
 def head_and_options(r: Reader, s: int, e: int) -> tuple[tuple[int, int] | None, dict[str, str]]:
     """An argument's positional part (span, None if the argument is only switches) and its ``\\Name:=value``
     options (lower-case names)."""
-    depth: list[str] = []
-    cut = []
-    for i in range(s, e):
-        ch = r.m[i]
-        if ch in OPENERS:
-            depth.append(OPENERS[ch])
-        elif depth and ch == depth[-1]:
-            depth.pop()
-        elif ch == "\\" and not depth:
-            cut.append(i)
+    cut = _top_level(r, s, e, "\\")
     head_end = cut[0] if cut else e
     hs, he = s, head_end
     while hs < he and r.m[hs].isspace():

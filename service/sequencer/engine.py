@@ -25,7 +25,7 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 from drivers.interfaces import (
     DeviceError,
@@ -52,6 +52,9 @@ from service.sequencer.states import (
 from service.sequencer.steps import Step
 
 log = logging.getLogger(__name__)
+
+
+T = TypeVar("T")
 
 
 class Engine(SweepMeasuring):
@@ -161,14 +164,9 @@ class Engine(SweepMeasuring):
     async def run(self) -> RunResult:
         sweeps: dict[str, list[Sweep]] = {"calibration": [], "validation": []}
         skipped: list[str] = []
-        calibration = None
-        error = None
-        final, reason = JobState.SUCCEEDED, None
-        if self.state == JobState.QUEUED:
-            self._set(JobState.RUNNING)
-        try:
-            await self._verify_robot()
-            self._t0 = time.monotonic()
+
+        async def measure_and_identify() -> Calibration | None:
+            calibration = None
             for task in self.resolved.tasks:
                 if task.id in self.completed:
                     sweeps[task.set].append(self.completed[task.id])
@@ -197,6 +195,27 @@ class Engine(SweepMeasuring):
                 await self.on_calibrated(calibration)
             elif not self.identify and self.on_measured is not None:
                 await self.on_measured(sweeps)
+            return calibration
+
+        calibration, error = await self._run_guarded(measure_and_identify, skipped)
+        return RunResult(self.state, sweeps, skipped, calibration, error, dict(self.counters))
+
+    async def _run_guarded(self, body: Callable[[], Awaitable[T]], skipped: list[str]) -> tuple[T | None, str | None]:
+        """Run ``body`` (a job's motions and what follows them) under the job's outcome rules, for
+        every kind of job: the robot is verified first and stopped on every way out; a cancel ends
+        ``cancelled``, a device, input or sweep error ``failed``, the service's shutdown
+        ``interrupted`` (re-raised, never re-run); the result event precedes the terminal state.
+        Returns (what ``body`` returned or None, the error text or None); ``skipped`` goes into the
+        result event as it stands when the job ends."""
+        value: T | None = None
+        error = None
+        final, reason = JobState.SUCCEEDED, None
+        if self.state == JobState.QUEUED:
+            self._set(JobState.RUNNING)
+        try:
+            await self._verify_robot()
+            self._t0 = time.monotonic()
+            value = await body()
         except Cancelled:
             final, reason = JobState.CANCELLED, "cancelled by request"
         except (DeviceError, InputError, SweepFailed, ValueError) as exc:
@@ -220,7 +239,7 @@ class Engine(SweepMeasuring):
                 "result", {"state": final.value, "skipped": skipped, "error": error, "counters": self.counters}
             )
             self._set(final, reason)
-        return RunResult(self.state, sweeps, skipped, calibration, error, dict(self.counters))
+        return value, error
 
     def _identify(self, sweeps: dict[str, list[Sweep]]) -> Calibration:
         cal = sweeps["calibration"]

@@ -17,8 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import DeviceError, Robot, Tracker
-from metrology.errors import InputError
+from drivers.interfaces import Robot, Tracker
 from metrology.robot import RobotModel
 from service.sequencer.engine import Engine
 from service.sequencer.iso9283_plan import IsoPlan, Visit
@@ -102,21 +101,17 @@ class IsoEngine(Engine):
     async def run(self) -> IsoRunResult:  # type: ignore[override]
         raw: list[RawVisit] = []
         missed: list[str] = []
-        report = None
-        error = None
-        final, reason = JobState.SUCCEEDED, None
-        if self.state == JobState.QUEUED:
-            self._set(JobState.RUNNING)
         t0 = self.clock()
         robot_time = None
-        try:
-            await self._verify_robot()
-            self._t0 = time.monotonic()
+
+        async def measure_and_analyse() -> dict[str, Any] | None:
+            nonlocal robot_time
+            report = None
             for visit in self.iso.visits:
                 got = await self._run_visit(visit)
                 if got is not None:
                     raw.append(got)
-                elif visit.measured:
+                else:
                     missed.append(visit.id)
                 self.done += 1
                 self._measured_here += 1
@@ -140,26 +135,9 @@ class IsoEngine(Engine):
             self.phase = "storing"
             if report is not None and self.on_report is not None:
                 await self.on_report(report)
-        except Cancelled:
-            final, reason = JobState.CANCELLED, "cancelled by request"
-        except (DeviceError, InputError, SweepFailed, ValueError) as exc:
-            error = f"{type(exc).__name__}: {exc}"
-            final, reason = JobState.FAILED, error
-        except asyncio.CancelledError:
-            error = "the service stopped during the job"
-            final, reason = JobState.INTERRUPTED, error
-            raise
-        except BaseException as exc:
-            error = f"{type(exc).__name__}: {exc}"
-            final, reason = JobState.FAILED, error
-            raise
-        finally:
-            self.phase = "ending"
-            await self._stop_all()
-            self.sink.emit(
-                "result", {"state": final.value, "skipped": missed, "error": error, "counters": self.counters}
-            )
-            self._set(final, reason)
+            return report
+
+        report, error = await self._run_guarded(measure_and_analyse, missed)
         return IsoRunResult(self.state, raw, missed, report, error, dict(self.counters), robot_time)
 
     async def _run_visit(self, visit: Visit) -> RawVisit | None:
