@@ -278,6 +278,36 @@ def test_no_body_is_read_before_the_token_is_checked(live_server) -> None:
         assert answer.startswith(b"HTTP/1.1 401"), answer[:200]
 
 
+def test_large_bodies_are_read_two_at_a_time_while_small_requests_pass(live_server) -> None:
+    """Two stalled 2 MiB bodies hold both large-body slots: a third large body waits unread until
+    the read timeout frees one (408), while health and small bodies answer at once."""
+    size = 2 << 20
+    head = b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
+    with live_server(body_timeout_s=1.5) as url:
+        host, port = url.removeprefix("http://").split(":")
+        body = b'{"robot": "ha06", "x": "' + b"y" * (size - 26) + b'"}'
+        answer, took = _raw(url, head % len(body) + body, wait_s=10)  # the parser process is started
+        assert answer.startswith(b"HTTP/1.1 422"), answer[:200]
+        stalled = [socket.create_connection((host, int(port)), timeout=10) for _ in range(2)]
+        try:
+            for s in stalled:
+                s.sendall(head % size + b'{"robot": ')
+            time.sleep(0.3)  # both are being read (and stall)
+            t0 = time.monotonic()
+            with httpx.Client(base_url=url, timeout=10) as c:
+                small = c.get("/v1/health")
+                small_s = time.monotonic() - t0
+                answer, took = _raw(url, head % len(body) + body, wait_s=10)
+            assert small.status_code == 200 and small_s < 1.0, small_s
+            assert answer.startswith(b"HTTP/1.1 422"), answer[:200]
+            assert took > 0.8, took  # it waited for a slot: the stalled bodies' 408 after 1.5 s
+            for s in stalled:
+                assert s.recv(4096).startswith(b"HTTP/1.1 408")
+        finally:
+            for s in stalled:
+                s.close()
+
+
 async def test_a_large_body_is_parsed_in_a_lower_priority_process_and_its_unknown_field_named() -> None:
     """Above ``INLINE_BYTES`` the parse runs in the parser process, niced below the API's process
     (the interpreter lock and the CPU stay with pause, cancel and health); its refusal still names

@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocketClose
 
 from service.api import problems
+from service.api.body import INLINE_BYTES
 from service.api.deps import Context, Reader
 from service.api.problems import Problem
 from service.api.routes import (
@@ -49,6 +50,9 @@ from service.store import Store
 VERSION = "0.1.0"
 
 
+LARGE_AT_ONCE = 2  # bodies over INLINE_BYTES read and handled at a time (the rest wait unread)
+
+
 class BodyLimit:
     """Authenticate, then read the request body under a size limit and a read timeout.
 
@@ -60,10 +64,16 @@ class BodyLimit:
       does not hold a connection and its buffer for ever).
 
     The body is read here, before the app sees any of it, and handed on whole: a limit enforced
-    while the app reads would surface as the app's own parse error instead of a 413."""
+    while the app reads would surface as the app's own parse error instead of a 413.
+
+    At most ``LARGE_AT_ONCE`` bodies larger than ``INLINE_BYTES`` (or of unknown size) are read and
+    handled at a time; the others wait unread, held back by TCP's own flow control, so ten clients
+    posting 16 MiB cost the event loop and the memory of two, not ten (the parser takes them one at
+    a time anyway)."""
 
     def __init__(self, app: ASGIApp, limit: int, timeout_s: float, settings: Settings) -> None:
         self.app, self.limit, self.timeout_s, self.settings = app, limit, timeout_s, settings
+        self._large = asyncio.Semaphore(LARGE_AT_ONCE)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -83,6 +93,14 @@ class BodyLimit:
         if declared is not None and declared.isdigit() and int(declared) > self.limit:
             await self._reject(scope, receive, send, 413, f"the request body is over {self.limit} bytes")
             return
+        small = declared is not None and declared.isdigit() and int(declared) <= INLINE_BYTES
+        if has_body and not small:
+            async with self._large:
+                await self._read_and_run(scope, receive, send)
+        else:
+            await self._read_and_run(scope, receive, send)
+
+    async def _read_and_run(self, scope: Scope, receive: Receive, send: Send) -> None:
         messages: list[Message] = []
         seen = 0
         while True:
