@@ -24,7 +24,18 @@ from urllib.parse import unquote
 
 import httpx
 import pytest
-from conftest_api import ADMIN, OPERATE, READ, TOKENS, bearer, running_app, small_job, wait_engine, wait_for
+from conftest_api import (
+    ADMIN,
+    OPERATE,
+    READ,
+    TOKENS,
+    bearer,
+    running_app,
+    serve_in_subprocess,
+    small_job,
+    wait_engine,
+    wait_for,
+)
 from prometheus_client.parser import text_string_to_metric_families
 from test_durability import _configs
 
@@ -306,6 +317,49 @@ def test_large_bodies_are_read_two_at_a_time_while_small_requests_pass(live_serv
         finally:
             for s in stalled:
                 s.close()
+
+
+def _children(pid: int) -> set[int]:
+    """The live child processes of ``pid`` (from /proc)."""
+    out = set()
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
+        except OSError:
+            continue
+        if fields.get("PPid", "").strip() == str(pid) and fields.get("State", "").strip()[:1] != "Z":
+            out.add(int(status.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:\t", 1)[1][:1]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("stop", ["SIGTERM", "SIGKILL"])
+def test_the_body_parser_process_ends_with_the_server(tmp_path: Path, stop: str) -> None:
+    """A large body starts the parser process; it ends when the server stops, even when the
+    server is killed and cannot stop it."""
+    import signal
+
+    with serve_in_subprocess(tmp_path) as url:
+        server = serve_in_subprocess.proc
+        before = _children(server.pid)
+        raw = b'{"robot": "ha06", "x": "' + b"y" * (2 << 20) + b'"}'
+        r = httpx.post(f"{url}/v1/jobs", content=raw, headers={"content-type": "application/json"}, timeout=30)
+        assert r.status_code == 422, r.text
+        parsers = _children(server.pid) - before
+        assert len(parsers) >= 1, "no parser process was started"
+        server.send_signal(getattr(signal, stop))
+        server.wait(30)
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in parsers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in parsers), f"the parser outlived the server ({stop})"
 
 
 async def test_a_large_body_is_parsed_in_a_lower_priority_process_and_its_unknown_field_named() -> None:

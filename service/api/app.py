@@ -24,7 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocketClose
 
 from service.api import problems
-from service.api.body import INLINE_BYTES
+from service.api.body import INLINE_BYTES, shutdown_parser
 from service.api.deps import Context, Reader
 from service.api.problems import Problem
 from service.api.routes import (
@@ -287,6 +287,7 @@ def create_app(settings: Settings) -> FastAPI:
         finally:
             cell_loop.stop()
             store.close()
+            shutdown_parser()
 
     app = FastAPI(
         title="arcpose",

@@ -17,6 +17,7 @@ import importlib
 import multiprocessing
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from functools import cache
@@ -31,6 +32,7 @@ from service.api.problems import Problem
 
 INLINE_BYTES = 1 << 20  # bodies up to 1 MiB are parsed in a thread of the API's process
 PARSER_NICE = 10  # the parser process yields the CPU to the API's process (pause, cancel, health) and the job
+PARENT_POLL_S = 1.0  # how often the parser process checks that the API's process is alive (s)
 MAX_ERRORS = 20  # validation errors reported per request
 ANY_OBJECT = "json"  # the target of JsonBody(): a JSON object of any content
 
@@ -73,6 +75,19 @@ def parse(target: str, raw: bytes) -> tuple[bool, Any]:
         return False, out
 
 
+def _parser_started(nice: int, parent: int) -> None:
+    """In the parser process: lower its priority, and end it when the API's process is gone (a
+    server killed with SIGKILL would otherwise leave it behind)."""
+    os.nice(nice)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _process_pool() -> ProcessPoolExecutor:
     global _pool
     with _pool_lock:
@@ -80,10 +95,19 @@ def _process_pool() -> ProcessPoolExecutor:
             _pool = ProcessPoolExecutor(
                 max_workers=1,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=os.nice,
-                initargs=(PARSER_NICE,),
+                initializer=_parser_started,
+                initargs=(PARSER_NICE, os.getpid()),
             )
         return _pool
+
+
+def shutdown_parser() -> None:
+    """Stop the parser process, if one was started (the server's shutdown)."""
+    global _pool
+    with _pool_lock:
+        pool, _pool = _pool, None
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _drop_pool(broken: ProcessPoolExecutor) -> None:

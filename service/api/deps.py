@@ -25,7 +25,7 @@ class Context:
     publisher: Any = None  # service.mqtt.MqttPublisher when [mqtt] is configured
 
 
-def get_context(request: Request) -> Context:
+async def get_context(request: Request) -> Context:
     return request.app.state.ctx
 
 
@@ -39,7 +39,7 @@ bearer = HTTPBearer(
 )
 
 
-def _caller(
+async def _caller(
     request: Request,
     security_scopes: SecurityScopes,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)],
