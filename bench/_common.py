@@ -73,3 +73,11 @@ class Goals:
         else:
             print("all goals met")
         return 1 if self.missed and "--check" in argv else 0
+
+
+def conditions() -> str:
+    """The machine's conditions for a bench's first line: CPUs, load average, Python."""
+    import os
+
+    avg = " ".join(f"{v:.1f}" for v in os.getloadavg())
+    return f"conditions: {os.cpu_count()} CPUs, load average {avg}, python {sys.version.split()[0]}"

@@ -34,10 +34,8 @@ from __future__ import annotations
 import argparse
 import math
 import multiprocessing
-import os
 import random
 import statistics
-import sys
 import tempfile
 import threading
 import time
@@ -47,6 +45,7 @@ from typing import Any
 
 import _common  # noqa: F401  (sets sys.path: the package and tests/)
 import httpx
+from _common import conditions
 from conftest_api import OPERATE, TOKENS, serve_in_subprocess, small_job
 from test_durability import _configs
 
@@ -286,9 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.full:
         args.races, args.controls, args.requests, args.seconds = 2000, 1000, 10_000, 30.0
     parts = args.part or ["races", "controls", "bodies", "metrics"]
-    load = os.getloadavg()
-    avg = " ".join(f"{v:.1f}" for v in load)
-    print(f"conditions: {os.cpu_count()} CPUs, load average {avg}, python {sys.version.split()[0]}")
+    print(conditions())
     results = Shown()
     with tempfile.TemporaryDirectory(prefix="arcpose-attack-") as tmp_s:
         tmp = Path(tmp_s)

@@ -39,6 +39,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -303,8 +305,10 @@ def serve_bare(port: int, db: str) -> None:
     uvicorn.run(bare_app(db), host="127.0.0.1", port=port, log_level="warning")
 
 
-def part_baseline(tmp: Path, job_doc: dict, seconds: float, rate: float, clients: int) -> dict[str, Any]:
-    """The same offered rate of ``GET /v1/jobs/{id}`` against the bare app serving the same document."""
+@contextmanager
+def bare_server(tmp: Path, job_doc: dict) -> Iterator[tuple[str, int]]:
+    """The bare baseline app in a child process, serving ``job_doc`` from its own SQLite; (its URL,
+    its pid). Stopped on exit."""
     import socket
     import sqlite3
 
@@ -334,6 +338,16 @@ def part_baseline(tmp: Path, job_doc: dict, seconds: float, rate: float, clients
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise SystemExit(f"the bare baseline did not start (see {tmp / 'bare.log'})")
             time.sleep(0.1)
+        yield base, proc.pid
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        log.close()
+
+
+def part_baseline(tmp: Path, job_doc: dict, seconds: float, rate: float, clients: int) -> dict[str, Any]:
+    """The same offered rate of ``GET /v1/jobs/{id}`` against the bare app serving the same document."""
+    with bare_server(tmp, job_doc) as (base, _pid):
         out: dict[str, Any] = {"sent": 0, "latency": [], "by_path": {}, "errors": []}
         path = f"/v1/jobs/{job_doc['id']}"
 
@@ -352,10 +366,6 @@ def part_baseline(tmp: Path, job_doc: dict, seconds: float, rate: float, clients
             "p50_ms": 1000 * _pct(lat, 0.50),
             "p99_ms": 1000 * _pct(lat, 0.99),
         }
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        log.close()
 
 
 # -- two instances on one PostgreSQL ----------------------------------------------------------------
