@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 
 from drivers.interfaces import RobotState, TrackerState
 from metrology.robot import builtin_models, model_to_dict
 from service.api.deps import Ctx, Reader
+from service.api.encoded import encoded
 from service.api.problems import Problem, problem_response, responses
 from service.api.schemas import CellOut, DeviceOut, Health, Ready, RobotList, RobotSummary
 
@@ -45,11 +46,11 @@ def ready(request: Request, ctx: Ctx, _: Reader):
 
 
 @router.get("/cell", response_model=CellOut)
-def cell(ctx: Ctx, _: Reader) -> CellOut:
+def cell(ctx: Ctx, _: Reader) -> Response:
     """The devices and their states, the robot model and the current job."""
     d = ctx.cell.describe()
     current = ctx.runner.current[0] if ctx.runner.current else None
-    return CellOut(
+    out = CellOut(
         name=d["name"],
         robot=DeviceOut(**d["robot"]),
         tracker=DeviceOut(**d["tracker"]),
@@ -57,6 +58,7 @@ def cell(ctx: Ctx, _: Reader) -> CellOut:
         model=model_to_dict(ctx.cell.model),
         current_job=current,
     )
+    return encoded(out)
 
 
 def _robots(ctx: Ctx) -> dict:
@@ -66,13 +68,15 @@ def _robots(ctx: Ctx) -> dict:
 
 
 @router.get("/robots", response_model=RobotList)
-def robots(ctx: Ctx, _: Reader) -> RobotList:
+def robots(ctx: Ctx, _: Reader) -> Response:
     """The built-in robot models and the cell's own."""
-    return RobotList(
-        items=[
-            RobotSummary(name=k, joints=m.n_joints, cell=k == ctx.cell.model.name)
-            for k, m in sorted(_robots(ctx).items())
-        ]
+    return encoded(
+        RobotList(
+            items=[
+                RobotSummary(name=k, joints=m.n_joints, cell=k == ctx.cell.model.name)
+                for k, m in sorted(_robots(ctx).items())
+            ]
+        )
     )
 
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi import APIRouter, Query
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 
 from service.api.deps import Ctx, Reader
+from service.api.encoded import encoded
 from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.routes.jobs import stored_job
 from service.api.schemas import (
@@ -29,18 +30,18 @@ def points(
     _: Reader,
     limit: int = Query(500, ge=1, le=5000),
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
-) -> PointPage:
+) -> Response:
     """Raw points as measured (every pass, including rejected ones), oldest first."""
     stored_job(ctx, job_id, plan=False)
     items, total = ctx.store.points(job_id, limit, offset)
-    return PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset)
+    return encoded(PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset))
 
 
 @router.get("/jobs/{job_id}/poses", response_model=PoseList, responses=responses(404))
-def poses(job_id: str, ctx: Ctx, _: Reader) -> PoseList:
+def poses(job_id: str, ctx: Ctx, _: Reader) -> Response:
     """Fitted {E} poses with their quality figures."""
     stored_job(ctx, job_id, plan=False)
-    return PoseList(items=[PoseOut(**p) for p in ctx.store.poses(job_id)])
+    return encoded(PoseList(items=[PoseOut(**p) for p in ctx.store.poses(job_id)]))
 
 
 @router.get("/jobs/{job_id}/result", response_model=ResultOut, responses=responses(404))

@@ -6,7 +6,7 @@ import math
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from fastapi import APIRouter, Header, Query
+from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import Discriminator, RootModel, Tag
 
@@ -15,6 +15,7 @@ from metrology.errors import InputError
 from metrology.robot import check_joints, model_to_dict
 from service.api.body import JsonBody, request_body
 from service.api.deps import Ctx, Operator, Reader
+from service.api.encoded import encoded
 from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.schemas import (
     JobOut,
@@ -214,20 +215,20 @@ def list_jobs(
     state: JobState | None = Query(None),
     limit: int = Query(50, ge=1, le=500),
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
-) -> JobPage:
+) -> Response:
     """Jobs, newest first, optionally of one state."""
     query = {"state": state.value if state else None, "limit": limit, "offset": offset}
     items, total = ctx.store.list_jobs(**query, plan=False)
     if any(_needs_plan(j) for j in items):  # queued jobs on the page: read it once more, with plans
         items, total = ctx.store.list_jobs(**query)
-    return JobPage(items=[job_out(j) for j in items], total=total, limit=limit, offset=offset)
+    return encoded(JobPage(items=[job_out(j) for j in items], total=total, limit=limit, offset=offset))
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=responses(404))
-def get_job(job_id: str, ctx: Ctx, _: Reader) -> JobOut:
+def get_job(job_id: str, ctx: Ctx, _: Reader) -> Response:
     """State, progress (configuration and point out of their totals, ETA) and timestamps."""
     job = stored_job(ctx, job_id, plan=False)
-    return job_out(stored_job(ctx, job_id) if _needs_plan(job) else job)
+    return encoded(job_out(stored_job(ctx, job_id) if _needs_plan(job) else job))
 
 
 async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
