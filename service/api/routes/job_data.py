@@ -32,16 +32,19 @@ def points(
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> Response:
     """Raw points as measured (every pass, including rejected ones), oldest first."""
-    stored_job(ctx, job_id, plan=False)
     items, total = ctx.store.points(job_id, limit, offset)
+    if not total:
+        stored_job(ctx, job_id, plan=False)  # a 404 for no such job (one query less for a job with points)
     return encoded(PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset))
 
 
 @router.get("/jobs/{job_id}/poses", response_model=PoseList, responses=responses(404))
 def poses(job_id: str, ctx: Ctx, _: Reader) -> Response:
     """Fitted {E} poses with their quality figures."""
-    stored_job(ctx, job_id, plan=False)
-    return encoded(PoseList(items=[PoseOut(**p) for p in ctx.store.poses(job_id)]))
+    items = ctx.store.poses(job_id)
+    if not items:
+        stored_job(ctx, job_id, plan=False)  # a 404 for no such job
+    return encoded(PoseList(items=[PoseOut(**p) for p in items]))
 
 
 @router.get("/jobs/{job_id}/result", response_model=ResultOut, responses=responses(404))
