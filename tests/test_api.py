@@ -276,6 +276,8 @@ async def test_every_error_is_a_problem(api):
         problem(await client.post("/v1/models/none/predict", json={}), 404)
         problem(await client.get("/v1/jobs/none/events"), 404)
         problem(await client.post("/v1/jobs/none/cancel"), 404)
+        for data in ("points", "poses", "result", "report"):
+            problem(await client.get(f"/v1/jobs/none/{data}"), 404, "none")
 
 
 # -- jobs --------------------------------------------------------------------------------------
