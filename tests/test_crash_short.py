@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+# After the package: bench/service.py must not shadow it (spawned children inherit the path).
+sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))
 
 import crash  # noqa: E402
 from conftest_db import PG_SLOW  # noqa: E402

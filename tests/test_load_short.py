@@ -8,7 +8,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+# After the package: bench/service.py must not shadow it (spawned children inherit the path).
+sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))
 
 import load  # noqa: E402  (bench/load.py)
 
