@@ -920,6 +920,7 @@ def latencies(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # a timed test: bench/load.py and bench/attack.py measure latency; here under -m slow
 def test_a_real_server_answers_within_100_ms_while_a_job_measures(latencies):
     """95 % of the answers within 100 ms (the rest allows for a loaded test machine), half within 50."""
     measuring = sorted(dt for dt, state, i, n, point in latencies if state == "running" and point)
@@ -929,6 +930,7 @@ def test_a_real_server_answers_within_100_ms_while_a_job_measures(latencies):
     assert p50 < 0.050 and p95 < 0.100, f"p50, p95, max while measuring: {ms} ms"
 
 
+@pytest.mark.slow  # a timed test: bench/load.py and bench/attack.py measure latency; here under -m slow
 def test_a_real_server_answers_within_100_ms_during_the_whole_job(latencies):
     """Identification runs in a worker thread, so the API keeps answering while it runs (99 % within
     100 ms: the rest allows for a loaded test machine, where the GIL is shared with numpy)."""

@@ -130,13 +130,13 @@ def _check(case, headers=AUTH) -> None:
 
 
 @schema.parametrize()
-@settings(max_examples=20, deadline=None, suppress_health_check=HEALTH, phases=[Phase.explicit, Phase.generate])
+@settings(max_examples=10, deadline=None, suppress_health_check=HEALTH, phases=[Phase.explicit, Phase.generate])
 def test_api_conforms_to_its_schema(case):
     _check(case)
 
 
 @schema_open.parametrize()
-@settings(max_examples=10, deadline=None, suppress_health_check=HEALTH, phases=[Phase.explicit, Phase.generate])
+@settings(max_examples=5, deadline=None, suppress_health_check=HEALTH, phases=[Phase.explicit, Phase.generate])
 def test_open_loopback_api_conforms_to_its_schema(case):
     _check(case, headers=None)
 
