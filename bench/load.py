@@ -17,6 +17,11 @@ temporary folder, sim real-time factor ``--rtf``, settle 0.05 s):
   primary key from SQLite (the loaded run's job document), at the same offered rate from as many
   clients, for as long; the service's ``GET /v1/jobs/{id}`` p99 over the baseline's (goal: 3x).
 
+- identification under load (issue 14; skipped with ``--no-identify``): a job of 112
+  configurations (sim real-time factor 200) is measured to its last two, then ``--rate`` GETs/s
+  of ``GET /v1/jobs/{id}`` run through its identification; the p99 of the requests scheduled
+  while it identified, over the last run's bare baseline p99 (goal: 3x).
+
 Part 2 (PostgreSQL; skipped with ``--no-pg``): 200 queued jobs round robin over 4 cells, two
 claimer processes (each its own Store, as two service instances) race ``claim_next`` over the
 cells until none is queued (the claimer of ``tests/test_store.py``). Figures: claims per
@@ -56,6 +61,9 @@ POINTS = 6
 TIMING_GOAL = 0.10
 PACE_GOAL = 1.05  # issue 14: the job's time per point under load within 1.05x of the unloaded run
 API_GOAL = 3.0  # issue 14: GET /v1/jobs/{id} p99 within 3x the bare baseline's
+IDENT_CONFIGS = 112  # issue 14: a job of this size identifies while the API is loaded
+IDENT_RTF = 200.0  # its sim's real-time factor (to reach the identification soon)
+IDENT_LOAD_S = 30.0  # the longest the load runs through the job's end
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -136,6 +144,7 @@ async def _client(base: str, paths: list[str], rate: float, seconds: float, offs
             dt = time.perf_counter() - scheduled
             out["latency"].append(dt)
             out["by_path"].setdefault(path, []).append(dt)
+            out.setdefault("timed", []).append((scheduled, dt))
 
         while True:
             scheduled = t0 + k * interval
@@ -266,6 +275,75 @@ def part_load(tmp: Path, seconds: float, rate: float, clients: int, sse: int, rt
         }
     finally:
         srv.stop()
+
+
+# -- identification under load (issue 14) ------------------------------------------------------------
+
+
+async def _load_through_identification(base: str, job_id: str, rate: float, clients: int) -> dict[str, Any]:
+    """``GET /v1/jobs/{id}`` at ``rate`` while a job ends its last sweeps and identifies; the
+    window in which it identified (perf_counter s: all configurations done, still running)."""
+    out: dict[str, Any] = {"sent": 0, "latency": [], "by_path": {}, "errors": []}
+    window: dict[str, float] = {}
+    path = f"/v1/jobs/{job_id}"
+
+    async def watch() -> None:
+        async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
+            t_end = time.perf_counter() + IDENT_LOAD_S
+            while time.perf_counter() < t_end:
+                j = (await c.get(path)).json()
+                cfg, now = j["progress"]["configuration"], time.perf_counter()
+                if j["state"] == "running" and cfg["index"] >= cfg["total"]:
+                    window.setdefault("start", now)
+                elif j["state"] not in ("queued", "running"):
+                    window.setdefault("end", now)
+                    window["state"] = j["state"]  # type: ignore[assignment]
+                    return
+                await asyncio.sleep(0.02)
+
+    await asyncio.gather(
+        watch(), *(_client(base, [path], rate / clients, IDENT_LOAD_S, k / rate, out) for k in range(clients))
+    )
+    out["window"] = window
+    return out
+
+
+def part_identify(tmp: Path, rate: float, clients: int) -> dict[str, Any]:
+    """A job of ``IDENT_CONFIGS`` configurations (sim real-time factor ``IDENT_RTF``) measured to its
+    last two, then ``rate`` GETs/s of it through its identification; the latency of the requests
+    scheduled while it identified."""
+    srv = make_server(tmp / "identify", f"sqlite:///{tmp / 'identify.sqlite'}", IDENT_RTF, probe=False)
+    srv.start()
+    try:
+        with srv.client() as c:
+            job = _start_job(c, IDENT_CONFIGS)
+            deadline = time.monotonic() + 900
+            while True:
+                j = c.get(f"/v1/jobs/{job}").json()
+                cfg = j["progress"]["configuration"]
+                if j["state"] not in ("queued", "running"):
+                    raise SystemExit(f"the {IDENT_CONFIGS}-configuration job ended {j['state']} before the load")
+                if cfg["index"] >= cfg["total"] - 2:
+                    break
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"the {IDENT_CONFIGS}-configuration job did not get to its last sweeps")
+                time.sleep(0.05)
+        out = asyncio.run(_load_through_identification(srv.url, job, rate, clients))
+    finally:
+        srv.stop()
+    w = out["window"]
+    if "start" not in w or "end" not in w:
+        raise SystemExit(f"no identification seen within {IDENT_LOAD_S:g} s of load: {w}")
+    during = [dt for t, dt in out.get("timed", []) if w["start"] <= t <= w["end"]]
+    return {
+        "configurations": IDENT_CONFIGS,
+        "state": w.get("state"),
+        "identify_s": w["end"] - w["start"],
+        "answered_during": len(during),
+        "errors": len(out["errors"]),
+        "p50_ms": 1000 * _pct(during, 0.50),
+        "p99_ms": 1000 * _pct(during, 0.99),
+    }
 
 
 # -- the bare baseline -------------------------------------------------------------------------------
@@ -436,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sse", type=int, default=50, help="SSE subscribers")
     ap.add_argument("--rtf", type=float, default=RTF, help="sim real-time factor")
     ap.add_argument("--no-pg", action="store_true", help="leave out the two-instance PostgreSQL part")
+    ap.add_argument("--no-identify", action="store_true", help="leave out the identification under load")
     ap.add_argument("--runs", type=int, default=1, help="loaded runs (each with its own unloaded baseline)")
     ap.add_argument("--check", action="store_true", help="exit 1 when a goal is missed")
     args = ap.parse_args(argv)
@@ -460,8 +539,20 @@ def main(argv: list[str] | None = None) -> int:
         f"          GET /v1/jobs/{{id}} p99 / bare baseline p99 per run {', '.join(f'{r:.1f}x' for r in p99s)} "
         f"(goal <= {API_GOAL:g}x in each): {'met' if api_ok else 'MISSED'}"
     )
-    print("          identification of a 112-configuration job under load: not measured by this bench")
-    ok &= pace_ok and api_ok
+    ident_ok = True
+    if not args.no_identify:
+        with tempfile.TemporaryDirectory(prefix="arcpose-load-") as tmp:
+            g = results["identify"] = part_identify(Path(tmp), args.rate, args.clients)
+        base_p99 = results["runs"][-1]["baseline"]["p99_ms"]
+        ratio = g["p99_ms"] / base_p99
+        ident_ok = ratio <= API_GOAL and g["errors"] == 0 and g["state"] == "succeeded"
+        print(
+            f"          identification of a {g['configurations']}-configuration job ({g['identify_s']:.1f} s, "
+            f"ended {g['state']}) under {args.rate:g} GETs/s: {g['answered_during']} answered while it identified, "
+            f"{g['errors']} errors, p50 {g['p50_ms']:.1f} ms, p99 {g['p99_ms']:.1f} ms = {ratio:.1f}x the last run's "
+            f"bare baseline p99 (goal <= {API_GOAL:g}x): {'met' if ident_ok else 'MISSED'}"
+        )
+    ok &= pace_ok and api_ok and ident_ok
     if not args.no_pg:
         with PgDatabase() as pg:
             g = results["claims"] = part_claims(pg.schema_url())
