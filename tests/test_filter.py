@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -94,6 +95,9 @@ def test_nominal_model_gives_the_input_back_to_the_last_byte(tmp_path, capsys, n
     ctrl = _write_model(tmp_path, m, "ctrl.json")
     assert main(["filter", ctrl, str(prog), "-o", str(out), "--controller-model", ctrl, *extra]) == 0
     assert out.read_bytes() == text.encode()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # a new file's mode, not the temporary file's 0600
     assert "0 left out" in capsys.readouterr().err
 
 

@@ -3,8 +3,8 @@
 A route that returns a model lets FastAPI dump it to a dict, validate that dict against the
 ``response_model`` again and serialize it: three passes over the data. The hot read routes
 (a job, the job list, points, poses, the cell, the robots) build their model, which validates
-it, and return it encoded here: one pass, about a third of such a route's CPU. The route keeps
-its ``response_model`` for the OpenAPI document.
+it, and return it encoded here: one pass (``bench/api_cost.py`` measures what it saves). The
+route keeps its ``response_model`` for the OpenAPI document.
 """
 
 from __future__ import annotations
@@ -13,6 +13,6 @@ from fastapi.responses import Response
 from pydantic import BaseModel
 
 
-def encoded(model: BaseModel, status_code: int = 200) -> Response:
-    """``model`` as JSON by its field aliases (as FastAPI would write it)."""
-    return Response(model.model_dump_json(by_alias=True), status_code=status_code, media_type="application/json")
+def encoded(model: BaseModel) -> Response:
+    """``model`` as a 200 JSON response, by its field aliases (as FastAPI would write it)."""
+    return Response(model.model_dump_json(by_alias=True), media_type="application/json")
