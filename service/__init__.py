@@ -9,5 +9,7 @@ here, in the package every entry point imports first (``arcpose``, ``python -m s
 
 import os
 
+__version__ = "0.1.0"
+
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")

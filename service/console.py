@@ -59,6 +59,12 @@ def _tracker(sub: argparse._SubParsersAction) -> None:
     tracker.register(sub)
 
 
+def _worker(sub: argparse._SubParsersAction) -> None:
+    from service.cli import worker
+
+    worker.register(sub)
+
+
 def _export(sub: argparse._SubParsersAction) -> None:
     from service.cli import export
 
@@ -84,6 +90,7 @@ GROUPS: tuple[tuple[tuple[str, ...], Callable[[argparse._SubParsersAction], None
     (("demo",), _demo),
     (("plan",), _plan),
     (("serve", "openapi"), _serve),
+    (("worker",), _worker),
     (("example",), _example),
     (("robot",), _robot),
     (("tracker", "emulate"), _tracker),

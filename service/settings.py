@@ -101,6 +101,11 @@ class Settings(BaseSettings):
     # than cores only queue for the interpreter, and delay the job's thread behind them.
     api_threads: int | None = Field(None, ge=1, le=256)
     mqtt: MqttSettings | None = None  # [mqtt]: publish job events for cell scheduling
+    # Where the cell's devices and jobs run: "process", a worker process of their own that
+    # ``arcpose serve`` starts (the API is its client, so neither slows the other and an API crash
+    # leaves the job measuring); "thread", a thread of the API's process (an app embedded in a
+    # test or a script, where nothing forks).
+    worker: Literal["process", "thread"] = "process"
 
     @classmethod
     def settings_customise_sources(

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import signal
 import socket
 import threading
 import time
@@ -114,7 +115,11 @@ def api_settings(tmp_path: Path, clean_env) -> Callable[..., Settings]:
 
     def make(**overrides: Any) -> Settings:
         k = next(counter)
-        base = {"database_url": f"sqlite:///{tmp_path / f'arcpose-{k}.sqlite'}", "data_dir": tmp_path / f"data-{k}"}
+        base = {
+            "database_url": f"sqlite:///{tmp_path / f'arcpose-{k}.sqlite'}",
+            "data_dir": tmp_path / f"data-{k}",
+            "worker": "thread",  # the app embedded here: its devices on a thread (no fork)
+        }
         return load_settings(None, **{**base, **overrides})
 
     return make
@@ -209,6 +214,7 @@ def serve_in_subprocess(tmp: Path, env: dict[str, str] | None = None, timeout_s:
         env=child_env,
         stdout=log,
         stderr=subprocess.STDOUT,
+        start_new_session=True,  # its group: the API and the cell's worker
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -231,7 +237,7 @@ def serve_in_subprocess(tmp: Path, env: dict[str, str] | None = None, timeout_s:
         try:
             proc.wait(30)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
         log.close()
 

@@ -132,7 +132,8 @@ _log = open(os.environ["ARCPOSE_TEST_PROBE"], "a", buffering=1, encoding="utf-8"
 
 
 def _rec(kind, robot, **kw):
-    row = {"t": time.time(), "pid": os.getpid(), "kind": kind, "joints_deg": list(robot.actual_joints_deg), **kw}
+    # "pid" is the service's process group (the API and the cell's worker process it forked).
+    row = {"t": time.time(), "pid": os.getpgrp(), "kind": kind, "joints_deg": list(robot.actual_joints_deg), **kw}
     _log.write(json.dumps(row) + "\n")
 
 
@@ -212,6 +213,7 @@ class Server:
     proc: subprocess.Popen | None = None
     port: int = 0
     starts: int = 0
+    groups: list[int] = field(default_factory=list)  # the process group of each start (API and worker)
     log: Path = field(init=False)
 
     def __post_init__(self) -> None:
@@ -242,6 +244,7 @@ class Server:
             self.proc = subprocess.Popen(
                 cmd, cwd=self.workdir, env=self.env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
             )
+        self.groups.append(self.proc.pid)
         deadline = time.monotonic() + timeout_s
         while True:
             if self.proc.poll() is not None:
@@ -260,11 +263,28 @@ class Server:
         self.proc.send_signal(sig)
 
     def kill(self) -> int:
-        """kill -9, and reap it."""
+        """kill -9 of the service (the API and the cell's worker: its process group), and reap it."""
         assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.kill()
+        self.kill_group()
         return self.proc.wait(10)
+
+    def kill_group(self, pgid: int | None = None) -> None:
+        """SIGKILL to process group ``pgid`` (default: the latest start's)."""
+        try:
+            os.killpg(self.groups[-1] if pgid is None else pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    def worker_pid(self, timeout_s: float = 10.0) -> int:
+        """The pid of the cell's worker process of the latest start (a child of the API)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            kids = Path(f"/proc/{self.pid}/task/{self.pid}/children").read_text().split()
+            if kids:
+                return int(kids[0])
+            if time.monotonic() > deadline:
+                raise AssertionError("the server has no worker process")
+            time.sleep(0.05)
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int:
         """Send ``sig`` and wait for the exit; kill -9 if it takes longer than ``timeout_s``."""
@@ -274,7 +294,7 @@ class Server:
             try:
                 return self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
+                self.kill_group()
                 self.proc.wait(10)
                 raise
         return self.proc.returncode
@@ -326,10 +346,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         return srv.start() if start else srv
 
     yield make
-    for srv in started:
-        if srv.alive():
-            try:
-                os.killpg(srv.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            srv.proc.wait(10)  # type: ignore[union-attr]
+    for srv in started:  # every start's group: a worker may outlive its API (an API-only kill)
+        for pgid in srv.groups:
+            srv.kill_group(pgid)
+        if srv.proc is not None:
+            srv.proc.wait(10)

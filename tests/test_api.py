@@ -98,7 +98,9 @@ async def done(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         for name in [n for n in os.environ if n.upper().startswith("ARCPOSE_")]:
             mp.delenv(name)
-        settings = load_settings(None, database_url=f"sqlite:///{tmp / 'db.sqlite'}", data_dir=tmp / "data")
+        settings = load_settings(
+            None, database_url=f"sqlite:///{tmp / 'db.sqlite'}", data_dir=tmp / "data", worker="thread"
+        )
     async with running_app(settings) as (app, client):
         r = await client.post("/v1/jobs", json=small_job(model="geometric"))
         assert r.status_code == 202, r.text

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -129,6 +130,7 @@ scopes = ["read"]
         env=env,
         stdout=log,
         stderr=subprocess.STDOUT,
+        start_new_session=True,  # its group: the API and the cell's worker
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -149,7 +151,7 @@ scopes = ["read"]
         try:
             proc.wait(15)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
         log.close()
 

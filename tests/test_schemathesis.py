@@ -54,6 +54,7 @@ def _settings(tmp, tokens: bool = True):
             database_url=f"sqlite:///{tmp / 'db.sqlite'}",
             data_dir=tmp / "data",
             max_body_bytes=256 * 1024,
+            worker="thread",  # the app is embedded here
             tokens=[{"name": "schemathesis", "token": TOKEN, "scopes": ["admin"]}] if tokens else [],
         )
     finally:

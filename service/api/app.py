@@ -16,6 +16,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
 
+from service import __version__
 from service.api import problems
 from service.api.body import shutdown_parser
 from service.api.deps import Context, Reader
@@ -32,18 +33,20 @@ from service.api.routes import (
     offline,
     program_filter,
 )
-from service.app.jobs import CellRunner
+from service.app.cell import running_cell
 from service.integrations.metrics import Metrics
-from service.runner.devices import build_cell
 from service.runner.loop_thread import LoopThread
 from service.settings import Settings, check_safe
 from service.store import Store
 
-VERSION = "0.1.0"
+VERSION = __version__
 
 
-def create_app(settings: Settings) -> FastAPI:
-    """The app for one cell. Refuses unsafe settings (real devices or a public address without tokens)."""
+def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
+    """The app for one cell. Refuses unsafe settings (real devices or a public address without tokens).
+
+    With ``settings.worker == "process"`` the app is a client of the cell's worker process (forked by
+    ``arcpose serve``, whose pid is ``worker_pid``; ``None``: a worker left running, attached to)."""
     check_safe(settings)
     metrics = Metrics()
 
@@ -51,34 +54,11 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads or os.cpu_count() or 2
         store = Store(settings.database_url)
-        cell = build_cell(settings)
-        cell_loop = LoopThread(f"cell-{settings.cell}")  # the devices and the jobs live there
-        cell_loop.start()
+        cell = _remote_cell if settings.worker == "process" else _cell_in_process
         try:
-            await cell_loop.run(cell.connect(settings.device_timeout_s))
-            publisher = None
-            if settings.mqtt is not None:
-                from service.integrations.mqtt import MqttPublisher
-
-                publisher = MqttPublisher(settings.mqtt, settings.cell, VERSION)
-                await publisher.start()
-            runner = CellRunner(store, cell, settings.data_dir, settings.device_timeout_s, metrics, publisher)
-            app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
-            await cell_loop.run(runner.start())
-            if publisher is not None:
-                for job_id in runner.interrupted_at_start:
-                    publisher.emit(
-                        job_id, "state", {"state": "interrupted", "reason": "the service stopped during the job"}
-                    )
-            try:
+            async with cell(app, settings, store, metrics, worker_pid):
                 yield
-            finally:
-                await runner.shutdown()
-                await cell_loop.run(cell.close(settings.device_timeout_s))
-                if publisher is not None:
-                    await publisher.stop()
         finally:
-            cell_loop.stop()
             store.close()
             shutdown_parser()
 
@@ -158,6 +138,38 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes, timeout_s=settings.body_timeout_s, settings=settings)
     app.add_middleware(TrustedHost, allowed_hosts=settings.trusted_hosts)
     return app
+
+
+@asynccontextmanager
+async def _cell_in_process(
+    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None
+) -> AsyncIterator[None]:
+    """The devices and the runner on a loop thread of this process."""
+    cell_loop = LoopThread(f"cell-{settings.cell}")  # the devices and the jobs live there
+    cell_loop.start()
+    try:
+        async with running_cell(settings, store, metrics, on_loop=cell_loop.run) as (cell, runner, publisher):
+            app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
+            yield
+    finally:
+        cell_loop.stop()
+
+
+@asynccontextmanager
+async def _remote_cell(
+    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None
+) -> AsyncIterator[None]:
+    """The devices and the runner in the cell's worker process; the app attaches to it."""
+    from service.worker.client import RemotePublisher, RemoteRunner
+
+    runner = RemoteRunner(settings, store, metrics, worker_pid)
+    await runner.start()
+    publisher = RemotePublisher(runner) if settings.mqtt is not None else None
+    app.state.ctx = Context(settings, store, runner.cell, runner, metrics, publisher)
+    try:
+        yield
+    finally:
+        await runner.shutdown()
 
 
 def exact_document(doc: dict, settings: Settings) -> None:

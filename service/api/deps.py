@@ -13,14 +13,15 @@ from service.app.jobs import CellRunner
 from service.runner.devices import Cell
 from service.settings import Settings
 from service.store import Store
+from service.worker.client import RemoteCell, RemoteRunner
 
 
 @dataclass
 class Context:
     settings: Settings
     store: Store
-    cell: Cell
-    runner: CellRunner
+    cell: Cell | RemoteCell  # the devices here, or as the cell's worker process reports them
+    runner: CellRunner | RemoteRunner
     metrics: Any
     publisher: Any = None  # service.mqtt.MqttPublisher when [mqtt] is configured
 

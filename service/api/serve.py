@@ -17,9 +17,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         settings = load_settings(args.config, **overrides)
         check_safe(settings)
-        app = create_app(settings)
     except (FileNotFoundError, UnsafeSettings, ValueError) as exc:
         raise UsageError(str(exc).splitlines()[0]) from None
+    worker_pid = None
+    if settings.worker == "process":  # before anything starts a thread: the worker is forked
+        from service.worker.process import fork_worker
+
+        worker_pid = fork_worker(settings)
+    app = create_app(settings, worker_pid)
     print(
         f"arcpose serving cell {settings.cell!r} on http://{settings.host}:{settings.port} "
         f"({'simulated cell' if settings.simulated else 'real devices'}, database {settings.database_url})"

@@ -122,6 +122,11 @@ class EventTail:
             self._tails.pop(job_id, None)
             self._dropped.pop(job_id, None)
 
+    def positions(self) -> dict[str, int]:
+        """Each job's tail and the id of its newest event (its base if it has none yet)."""
+        with self._lock:
+            return {job: (ids[-1] if ids else base) for job, (base, ids, _) in self._tails.items()}
+
     def active(self, job_id: str) -> bool:
         return job_id in self._tails
 

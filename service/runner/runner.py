@@ -46,6 +46,8 @@ class JobRunner:
         device_timeout_s: float = 5.0,
         metrics: Any = None,
         publisher: Any = None,
+        tail: EventTail | None = None,
+        notifier: Notifier | None = None,
     ) -> None:
         self.store, self.cell, self.data_dir = store, cell, Path(data_dir)
         self.device_timeout_s = device_timeout_s
@@ -55,8 +57,8 @@ class JobRunner:
         # Cancels the store accepted ("cancelling") for jobs this runner does not hold yet: a claim
         # committed in its thread whose job has not reached ``_run``. Touched on the runner's loop.
         self._early: set[str] = set()
-        self.notifier = Notifier()
-        self.tail = EventTail()  # the running job's committed events, for event-stream readers
+        self.notifier = notifier or Notifier()  # wakes event-stream readers on the loop it was made on
+        self.tail = tail or EventTail()  # the running job's committed events, for event-stream readers
         self.current: tuple[str, Engine] | None = None
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
@@ -268,6 +270,16 @@ class JobRunner:
         raise NotImplementedError
 
     # -- control from the API ----------------------------------------------------------------
+    @property
+    def current_job(self) -> str | None:
+        """The id of the job whose engine runs now, if any."""
+        return self.current[0] if self.current is not None else None
+
+    @property
+    def holds_a_job(self) -> bool:
+        """Whether a job is claimed here (running, or still being planned)."""
+        return self.current is not None or self._pending is not None
+
     def engine_for(self, job_id: str) -> Engine | None:
         return self.current[1] if self.current is not None and self.current[0] == job_id else None
 

@@ -49,7 +49,7 @@ def ready(request: Request, ctx: Ctx, _: Reader):
 def cell(ctx: Ctx, _: Reader) -> Response:
     """The devices and their states, the robot model and the current job."""
     d = ctx.cell.describe()
-    current = ctx.runner.current[0] if ctx.runner.current else None
+    current = ctx.runner.current_job
     out = CellOut(
         name=d["name"],
         robot=DeviceOut(**d["robot"]),
