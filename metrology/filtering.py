@@ -89,12 +89,18 @@ def _follow_turns(model: RobotModel, q: Array) -> None:
 
 
 def _near_sequence(
-    model: RobotModel, sols: Array, start: Array, prev: Array | None = None, resets: Array | None = None
+    model: RobotModel,
+    sols: Array,
+    start: Array,
+    prev: Array | None = None,
+    resets: Array | None = None,
+    anyway: bool = False,
 ) -> tuple[Array, Array]:
     """Follow the program: of the solutions (N, K, n) of each target, the one nearest the joints before it
-    (within the limits). ``prev`` (N, n): those joints when known (verification); else the previous choice
-    (``start`` first), or ``resets[k]`` where a joint move put the robot there (finite rows). Returns the
-    choices (N, n) and how much farther the next nearest solution lies (N,) rad (inf: none)."""
+    (within the limits). ``prev`` (N, n): those joints when known (verification; ``anyway``: where none is
+    within the limits, the nearest anyway, as without ``prev``); else the previous choice (``start`` first),
+    or ``resets[k]`` where a joint move put the robot there (finite rows). Returns the choices (N, n) and how
+    much farther the next nearest solution lies (N,) rad (inf: none)."""
     n_t = len(sols)
     out = np.full((n_t, sols.shape[2]), np.nan)
     margin = np.full(n_t, np.inf)
@@ -105,12 +111,16 @@ def _near_sequence(
         w = sols + two_pi * np.round((prev[:, None] - sols) / two_pi)
         w = np.where(w > hi, w - two_pi, np.where(w < lo, w + two_pi, w))
         d = np.linalg.norm(w - prev[:, None], axis=2)
-        d = np.where(np.isnan(d) | ~np.all((w >= lo) & (w <= hi), axis=2), np.inf, d)
+        d = np.where(np.isnan(d), np.inf, d)
+        inside = np.all((w >= lo) & (w <= hi), axis=2)
+        d = np.where(inside | (anyway & ~inside.any(axis=1, keepdims=True)), d, np.inf)
         best = d.argmin(axis=1)
         out = w[np.arange(n_t), best]
         ds = np.sort(d, axis=1)
         out[~np.isfinite(ds[:, 0])] = np.nan
-        margin = ds[:, 1] - ds[:, 0] if ds.shape[1] > 1 else margin
+        if ds.shape[1] > 1:
+            with np.errstate(invalid="ignore"):  # inf - inf where no solution is within reach
+                margin = ds[:, 1] - ds[:, 0]
         return out, np.where(np.isnan(margin), np.inf, margin)
     for k in range(n_t):
         if resets is not None and np.isfinite(resets[k]).all():
@@ -136,20 +146,71 @@ def _near_sequence(
 AMBIGUOUS = 4.0  # another start this near (in units of the chosen start's own error): choose from refined solutions
 
 
-def _near_check(model: RobotModel, solver: ik.Solver, targets: Array, start: Array, prev: Array) -> Array:
+def _near_check(
+    model: RobotModel,
+    solver: ik.Solver,
+    targets: Array,
+    start: Array,
+    prev: Array,
+    anyway: bool = False,
+    starts: Array | None = None,
+) -> Array:
     """The controller's near-mode solutions (N, n) rad of targets whose preceding joints ``prev`` (N, n) are
-    known, cheaply: the nearest of the closed-form starts, refined once. Where that refinement fails, or another
-    start lies almost as near (within ``AMBIGUOUS`` times the chosen start's error, ~0 for a model the closed
-    form is exact for), the nearest of every refined solution, as :func:`_near_sequence` gives it."""
-    pick, margin = _near_sequence(model, solver.starts(targets), start, prev)
+    known, cheaply: the nearest of the closed-form starts (``starts``, else computed), refined once. Where that
+    refinement fails, or another start lies almost as near (within ``AMBIGUOUS`` times the chosen start's
+    error, ~0 for a model the closed form is exact for), the nearest of every refined solution, as
+    :func:`_near_sequence` gives it (``anyway``: passed on)."""
+    cand = solver.starts(targets) if starts is None else starts
+    pick, margin = _near_sequence(model, cand, start, prev, anyway=anyway)
     sol = solver.refine(targets, pick, pick)
     q = np.where(sol.converged[:, None], sol.q, np.nan)
     err = np.linalg.norm(np.nan_to_num(q - pick, nan=np.inf), axis=1)
     bad = np.isfinite(pick).all(axis=1) & (~np.isfinite(err) | (margin <= AMBIGUOUS * err + 1e-9))
     if bad.any():
         rows = np.flatnonzero(bad)
-        q[rows] = _near_sequence(model, solver.solutions(targets[rows]), start, prev[rows])[0]
+        q[rows] = _near_sequence(model, solver.solutions(targets[rows]), start, prev[rows], anyway=anyway)[0]
     return q
+
+
+def _stood_at(q: Array, start: Array, resets: Array | None) -> Array:
+    """(N, n): the joints the robot stands at before each target of a program whose chosen joints are ``q``
+    (NaN rows: the target was skipped and the robot stayed), from ``start``, and ``resets`` rows (finite)
+    where a joint move just before a target put it there."""
+    prev = np.empty_like(q)
+    here = np.asarray(start, dtype=float)
+    for k in range(len(q)):
+        if resets is not None and np.isfinite(resets[k]).all():
+            here = resets[k]
+        prev[k] = here
+        if np.isfinite(q[k]).all():
+            here = q[k]
+    return prev
+
+
+def _near_program(
+    model: RobotModel, solver: ik.Solver, targets: Array, start: Array, resets: Array | None, rounds: int = 3
+) -> Array:
+    """The controller's near-mode solutions (N, n) rad of a program's targets in order: what
+    :func:`_near_sequence` of every refined solution gives (``anyway``: the nearest also beyond the limits,
+    for the limit check to name), without refining all of them. The order is followed on the closed-form
+    starts, the choices are refined, and each is checked by :func:`_near_check` from the refined choice
+    before it; choices it changes are taken and checked again (``rounds`` times), else every solution."""
+    cand = solver.starts(targets)
+    n_t = len(targets)
+    known = resets is not None and bool(np.isfinite(resets[1:]).all()) if n_t > 1 else True
+    if known:  # a joint move before every target: each target's preceding joints are known
+        prev = _stood_at(np.full(cand.shape[::2], np.nan), start, resets)
+        return _near_check(model, solver, targets, start, prev, True, cand)
+    first = _near_sequence(model, cand, start, resets=resets)[0]
+    sol = solver.refine(targets, first, first)
+    q = np.where(sol.converged[:, None], sol.q, np.nan)
+    for _ in range(rounds):
+        checked = _near_check(model, solver, targets, start, _stood_at(q, start, resets), True, cand)
+        same = np.isnan(checked) == np.isnan(q)
+        if (same & (np.nan_to_num(np.abs(checked - q)) < 1e-12)).all():
+            return q
+        q = checked
+    return _near_sequence(model, solver.solutions(targets), start, resets=resets, anyway=True)[0]
 
 
 def filter_poses(
@@ -195,7 +256,7 @@ def filter_poses(
         # the branch the controller takes for the original targets, in program order; the calibrated model's
         # solution on it by Newton from the controller's (its own nearest solution where the controller has none)
         start = np.zeros(n) if start is None else np.asarray(start, dtype=float)
-        q_ctrl = _near_sequence(controller, solver.solutions(targets), start, resets=resets)[0]
+        q_ctrl = _near_program(controller, solver, targets, start, resets)
         miss = ~np.isfinite(q_ctrl).all(axis=1)
         seed = q_ctrl.copy()
         if miss.any():

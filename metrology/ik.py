@@ -34,7 +34,8 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from metrology import ik_analytic
-from metrology.frames import Array, invert, log_so3, matrix_rpy
+from metrology.chain import link_fixed_transform
+from metrology.frames import Array, invert, log_so3, matrix_rpy, rpy_matrix, transform
 from metrology.kinematics import actual_angles, forward, link_frames
 from metrology.robot import RobotModel
 
@@ -77,6 +78,32 @@ class Chain:
         """Rigid link frames 1..n (N, n, 4, 4) in the chain's frame (no joint corrections)."""
         return link_frames(self._bare.vector(), self.n, np.atleast_2d(q))[:, :-1]
 
+    @cached_property
+    def _fixed(self) -> tuple[Array, list[Array]]:
+        """The model's base frame in the chain's frame and each link's fixed transform ``F_i`` (with its
+        theta; link i = ``F_i Rz(q_i)``), 4x4 mm."""
+        b = self._bare.base
+        return transform(rpy_matrix(b[3:]), b[:3]), [link_fixed_transform(row) for row in self.model.links]
+
+    def _link_frames(self, qa: Array) -> Array:
+        """Rigid link frames 1..n (N, n, 4, 4) at actual angles ``qa`` (N, n) rad: the same chain as
+        :func:`metrology.chain.link_frames`, walked as one fixed 4x4 product and one turn about z per link
+        (a few array operations per link: this is the inner loop of every Newton step)."""
+        base, fixed = self._fixed
+        out = np.empty((len(qa), self.n, 4, 4))
+        c, s = np.cos(qa), np.sin(qa)
+        out[:, :, 3] = (0.0, 0.0, 0.0, 1.0)
+        a = np.broadcast_to(base[:3] @ fixed[0], (len(qa), 3, 4))
+        for i in range(self.n):
+            if i:  # rows x, y, z of the previous frame times F_i, as one (3N, 4) x (4, 4) product
+                a = (np.ascontiguousarray(out[:, i - 1, :3]).reshape(-1, 4) @ fixed[i]).reshape(-1, 3, 4)
+            x, y = a[:, :, 0], a[:, :, 1]
+            ci, si = c[:, i, None], s[:, i, None]
+            out[:, i, :3, 0] = ci * x + si * y
+            out[:, i, :3, 1] = ci * y - si * x
+            out[:, i, :3, 2:] = a[:, :, 2:]
+        return out
+
     def pose_and_jacobian(self, q: Array) -> tuple[Array, Array, Array]:
         """Tip poses (N, 4, 4), the joint Jacobian (N, 6, n): position (mm/rad) then rotation rows, and the
         rigid link frames (N, n, 4, 4)."""
@@ -84,14 +111,18 @@ class Chain:
         # the chain at the joints' actual angles (compliance, joint-error maps), as forward() walks it; the
         # corrections' own small derivative is left out of the Jacobian
         qa = actual_angles(self._bare, q) if self._corrected else q
-        f = link_frames(self._bare.vector(), self.n, qa)
+        f = self._link_frames(np.asarray(qa, dtype=float))
         t = f[:, -1] @ self.tip
-        z = f[:, :-1, :3, 2]
-        o = f[:, :-1, :3, 3]
+        z = f[:, :, :3, 2]
+        o = f[:, :, :3, 3]
         jac = np.empty((len(q), 6, self.n))
-        jac[:, :3] = np.swapaxes(np.cross(z, t[:, None, :3, 3] - o), 1, 2)
+        r = t[:, None, :3, 3] - o
+        # z x r, component by component (np.cross costs more than the rest of the Jacobian)
+        jac[:, 0] = z[..., 1] * r[..., 2] - z[..., 2] * r[..., 1]
+        jac[:, 1] = z[..., 2] * r[..., 0] - z[..., 0] * r[..., 2]
+        jac[:, 2] = z[..., 0] * r[..., 1] - z[..., 1] * r[..., 0]
         jac[:, 3:] = np.swapaxes(z, 1, 2)
-        return t, jac, f[:, :-1]
+        return t, jac, f
 
 
 def pose_error(target: Array, t: Array) -> Array:

@@ -1,0 +1,89 @@
+"""Near-mode filtering (UR's ``get_inverse_kin(x, qnear)``, the program followed in order) solved cheaply: the
+same choices as refining every closed-form solution, from far fewer Newton solves; and the IK chain's fast walk
+against the shared forward kinematics."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from metrology import filtering, ik
+from metrology.kinematics import link_frames
+from metrology.robot import builtin_model
+
+
+def _factory_ur(seed: int = 3):
+    """A UR10e as its controller knows it after a factory calibration (a few 0.01 mm / 0.001 deg off the
+    published DH, so the closed form is no longer exact), and random reachable flange targets."""
+    rng = np.random.default_rng(seed)
+    nom = builtin_model("ur10e")
+    scale = np.array([2e-4, 0.05, 2e-4, 0.05, 2e-4])  # rad, mm, rad, mm, rad
+    ctrl = replace(nom, links=nom.links + rng.normal(0.0, 1.0, nom.links.shape) * scale)
+    return ctrl, rng
+
+
+def _program(ctrl, rng, n: int):
+    chain = filtering.controller_chain(ctrl, "controller")
+    q = rng.uniform(-2.5, 2.5, (n, 6))
+    return chain, chain.pose(q), q
+
+
+@pytest.mark.parametrize("resets", ["none", "some", "all"])
+def test_near_program_chooses_what_every_refined_solution_gives(resets):
+    """In program order, from the start joints and the joint moves between targets: the choice of
+    :func:`filtering._near_program` equals the nearest of every refined solution (the exact rule), row by row."""
+    ctrl, rng = _factory_ur()
+    chain, targets, q = _program(ctrl, rng, 120)
+    start = np.radians([0.0, -90.0, 90.0, -90.0, -90.0, 0.0])
+    jump = None
+    if resets != "none":
+        jump = q + rng.uniform(-0.1, 0.1, q.shape)
+        if resets == "some":
+            jump[rng.random(len(q)) < 0.5] = np.nan
+    solver = ik.Solver(chain)
+    exact = filtering._near_sequence(ctrl, solver.solutions(targets), start, resets=jump)[0]
+    fast = filtering._near_program(ctrl, solver, targets, start, jump)
+    assert np.isfinite(exact).all()
+    np.testing.assert_allclose(fast, exact, atol=1e-9)
+
+
+def test_near_mode_filter_refines_about_one_solution_per_target(monkeypatch):
+    """The filter's Newton work in near mode: about two solves per target (the controller's choice of the
+    original, the calibrated model's, the check of the filtered one), not one per closed-form solution (8)."""
+    ctrl, rng = _factory_ur()
+    cal = replace(ctrl, links=ctrl.links + rng.normal(0.0, 1e-3, ctrl.links.shape))
+    _, targets, q = _program(ctrl, rng, 200)
+    rows = []
+    newton = ik.newton
+
+    def counting(chain, tg, start, **kw):
+        rows.append(len(tg))
+        return newton(chain, tg, start, **kw)
+
+    monkeypatch.setattr(ik, "newton", counting)
+    res = filtering.filter_poses(cal, ctrl, targets, start=q[0], resets=q + 0.05)
+    assert res.kept.mean() > 0.95
+    assert sum(rows) <= 4 * len(targets)  # every solution refined: >= 8 per target for the original alone
+
+
+def test_chain_walk_is_the_shared_forward_kinematics():
+    """:meth:`ik.Chain.pose_and_jacobian` walks the chain its own way: the same frames as
+    :func:`metrology.kinematics.link_frames` (a turned, shifted frame; a calibrated-looking model), and the
+    Jacobian's position rows are the pose's derivative."""
+    ctrl, rng = _factory_ur()
+    model = replace(ctrl, links=ctrl.links + rng.normal(0.0, 1e-2, ctrl.links.shape))
+    frame = filtering.frame_matrix(np.array([100.0, -40.0, 25.0, 0.3, -1.1, 2.0]))
+    chain = ik.Chain(model, frame, np.eye(4))
+    q = rng.uniform(-3.0, 3.0, (50, 6))
+    t, jac, f = chain.pose_and_jacobian(q)
+    ref = link_frames(chain._bare.vector(), 6, q)
+    np.testing.assert_allclose(f, ref[:, :-1], atol=1e-9)
+    np.testing.assert_allclose(t, ref[:, -1], atol=1e-9)
+    eps = 1e-6
+    for k in range(6):
+        dq = q.copy()
+        dq[:, k] += eps
+        num = (chain.pose_and_jacobian(dq)[0][:, :3, 3] - t[:, :3, 3]) / eps
+        np.testing.assert_allclose(jac[:, :3, k], num, atol=1e-3)
