@@ -10,8 +10,13 @@ and a reversed joint):
 - a calibration of 56 + 56 sweeps (6 x 20 deg, unidirectional approach) with ``model="joint-errors"``
   (``geometric`` with ideal joints): the calibrated model;
 - targets: the true TCP poses at random joints within the calibrated workspace (the calibration configurations'
-  span, +-80 deg, +-100 deg for the UR) and farther than 2.5 deg from singular, given in
-  the controller's base frame (the true robot's), with their configuration branch; a UR has no flags, so its
+  span, +-80 deg, +-100 deg for the UR) and farther than 2.5 deg from singular, with their configuration
+  branch, given in the controller's base frame as the cell knows it: the targets' frame measured in {S} by the
+  same tracker and brought into the controller base through the calibrated model
+  (``metrology.filtering.registered_frame``). The tool cannot place the true controller base's turn about axis 1
+  (a constant joint-1 error, here the backlash of the one-sided approach and the transmission error's mean over
+  the span, looks the same), so the calibrated base carries that turn; the figures of targets in the true
+  controller base are printed beside (``--true-base``: the goals on them). A UR has no flags, so its
   targets are one program run in order, each branch the nearest solution to the joints before it (qnear), each
   target after a joint move to its own joints off by up to 5 deg (an approach ``movej``: without it the
   nearest solutions of random consecutive targets wander to joints up to +-360 deg, outside the calibrated
@@ -28,7 +33,7 @@ and the speed of filtering against the controller model's forward kinematics of 
 run (median of repeats).
 
     python bench/filter.py [--targets N] [--seed S] [--ideal] [--repeats K] [--robots ha06,ur10e,arm6]
-        [--no-approach] [--check]
+        [--no-approach] [--true-base] [--check]
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ from _common import Goals, median_time
 import simdata
 from metrology import ik
 from metrology.calibration import calibrate
-from metrology.filtering import controller_chain, filter_poses, frame_matrix
+from metrology.filtering import controller_chain, filter_poses, frame_matrix, registered_frame
 from metrology.frames import log_so3
 from metrology.kinematics import forward
 from metrology.robot import ControllerFrames, builtin_model, model_from_dict, model_to_dict
@@ -71,6 +76,12 @@ ARM6 = {
         "joint_zero_deg": [0, -90, 0, 0, 0, 0],
         "joint_sign": [1, 1, -1, 1, 1, 1],
     },
+}
+
+
+FRAMES = {
+    "registered": "registered in {S} through the calibrated model (measured by the same tracker)",
+    "true base": "the true controller base (its turn about axis 1 not observable from the tool)",
 }
 
 
@@ -102,7 +113,9 @@ def true_tcp(robot: simdata.Robot, q_deg: np.ndarray, flange: np.ndarray) -> np.
     return np.array([robot.fk(q) @ inv_tool @ flange @ TCP for q in q_deg])
 
 
-def run(name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approach: bool = True) -> dict:
+def run(
+    name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approach: bool = True, true_base: bool = False
+) -> dict:
     rng = np.random.default_rng(seed)
     nom = nominal(name)
     truth = simdata.perturbed(simdata.Robot.from_model_dict(model_to_dict(nom)), rng)
@@ -146,8 +159,13 @@ def run(name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approac
     base_ctrl = truth.base() @ frame_matrix(nom.controller.base)  # the controller's base frame in {S}
     flange_ctrl = frame_matrix(nom.controller.flange)
     intended_s = true_tcp(truth, q, flange_ctrl)
-    targets = np.linalg.inv(base_ctrl) @ intended_s  # TCP in the controller base
-    flange_t = targets @ np.linalg.inv(TCP)
+    # the targets' frame: registered in {S} through the calibrated model (a user frame measured by the same
+    # tracker), or the true controller base (which no measurement of the tool can place about axis 1)
+    inv_tcp = np.linalg.inv(TCP)
+    frames = {"registered": registered_frame(cal, intended_s) @ inv_tcp}
+    frames["true base"] = np.linalg.inv(base_ctrl) @ intended_s @ inv_tcp
+    main_frame = "true base" if true_base else "registered"
+    flange_t = frames[main_frame]
     near = name == "ur10e"
     cc = controller_chain(ctrl, "controller")
     csolver = ik.Solver(cc)
@@ -181,21 +199,14 @@ def run(name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approac
     # keep the targets the controller itself reaches on its branch (the unfiltered program must run)
     keep = np.isfinite(q_unf).all(axis=1)
     idx = np.flatnonzero(keep)[:n_targets]
-    q, intended_s, targets, flange_t, q_unf = q[idx], intended_s[idx], targets[idx], flange_t[idx], q_unf[idx]
+    q, intended_s, flange_t = q[idx], intended_s[idx], flange_t[idx]
+    frames = {k: v[idx] for k, v in frames.items()}
     if branch is not None:
         branch = branch[idx]
     if near:
         start = np.radians(q[0])
         if approach:
             resets = np.radians(q + rng.uniform(-5.0, 5.0, q.shape))
-        q_unf = controller_ik(flange_t)
-
-    res = filter_poses(cal, ctrl, flange_t, branch=branch, start=start if near else None, resets=resets)
-    ok = res.reached & res.kept
-    prev = np.vstack([start[None], res.filtered_q[:-1]]) if near else None
-    if resets is not None:
-        prev = resets
-    q_filt = controller_ik(res.filtered, prev)
 
     def reached(qc: np.ndarray, sides: str) -> np.ndarray:
         """True TCP poses in {S} when the robot is commanded to ``qc`` (rad): each joint arriving from the
@@ -203,18 +214,32 @@ def run(name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approac
         sign = np.ones(qc.shape) if sides == "fixed" else rng.choice([-1.0, 1.0], qc.shape)
         return true_tcp(truth, joints.true_angles(np.degrees(qc), sign, rng), flange_ctrl)
 
-    good = ok & np.isfinite(q_filt).all(axis=1)
-    cal_s = forward(replace(cal, tool=np.zeros(3)), q_filt[good]) @ frame_matrix(cal.controller.flange) @ TCP
-    figures = {}
-    for sides in ("fixed", "random"):
-        r_unf = reached(q_unf[good], sides)
-        r_f = reached(q_filt[good], sides)
-        figures[sides] = (
-            np.linalg.norm(r_unf[:, :3, 3] - intended_s[good, :3, 3], axis=1),
-            np.linalg.norm(r_f[:, :3, 3] - intended_s[good, :3, 3], axis=1),
-            # the calibrated model's own prediction at the commanded joints (its base in {S}, flange, TCP)
-            np.linalg.norm(cal_s[:, :3, 3] - r_f[:, :3, 3], axis=1),
-        )
+    def program(flange: np.ndarray):
+        """The unfiltered and the filtered program of flange targets run on the true robot: the filter's
+        result, the commanded joints of the filtered program, which targets ran, and the figures per side."""
+        q_u = controller_ik(flange)
+        r = filter_poses(cal, ctrl, flange, branch=branch, start=start if near else None, resets=resets)
+        prev = np.vstack([start[None], r.filtered_q[:-1]]) if near else None
+        if resets is not None:
+            prev = resets
+        q_f = controller_ik(r.filtered, prev)
+        ran = r.reached & r.kept & np.isfinite(q_f).all(axis=1) & np.isfinite(q_u).all(axis=1)
+        # the calibrated model's own prediction at the commanded joints (its base in {S}, flange, TCP)
+        cal_s = forward(replace(cal, tool=np.zeros(3)), q_f[ran]) @ frame_matrix(cal.controller.flange) @ TCP
+        figs = {}
+        for sides in ("fixed", "random"):
+            r_unf = reached(q_u[ran], sides)
+            r_f = reached(q_f[ran], sides)
+            figs[sides] = (
+                np.linalg.norm(r_unf[:, :3, 3] - intended_s[ran, :3, 3], axis=1),
+                np.linalg.norm(r_f[:, :3, 3] - intended_s[ran, :3, 3], axis=1),
+                np.linalg.norm(cal_s[:, :3, 3] - r_f[:, :3, 3], axis=1),
+            )
+        return r, q_f, ran, figs
+
+    res, q_filt, good, figures = program(flange_t)
+    other = "registered" if true_base else "true base"
+    figures_other = program(frames[other])[3]["fixed"]
     # IK convergence at the TCP and branch
     conv = (res.residual_mm < 1e-3) & (res.residual_rad < 1e-6) & (res.iterations <= 10)
     turn = (q_filt - res.filtered_q + np.pi) % (2 * np.pi) - np.pi  # a whole turn of a joint is the same pose
@@ -234,6 +259,8 @@ def run(name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approac
     outside = (np.degrees(np.abs(q_filt[good])) > span + 1e-6).any(axis=1)
     e_pred = figures["fixed"][2]
     return {
+        "frame": main_frame,
+        "other": (other, figures_other),
         "base_turn_deg": base_turn,
         "base_shift_mm": d[:3, 3],
         "outside": int(outside.sum()),
@@ -265,13 +292,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--ideal", action="store_true", help="ideal joints (default: realistic)")
     ap.add_argument("--robots", default="ha06,ur10e,arm6")
     ap.add_argument("--no-approach", action="store_true", help="UR: no approach move before each target")
+    ap.add_argument("--true-base", action="store_true", help="goals on targets in the true controller base")
     ap.add_argument("--check", action="store_true")
     args = ap.parse_args(argv)
     goals = Goals()
     joints = "ideal" if args.ideal else "realistic"
     print(f"bench/filter.py: {args.targets} targets per robot, seed {args.seed}, {joints} joints")
     for name in args.robots.split(","):
-        r = run(name, args.targets, args.seed, args.ideal, args.repeats, not args.no_approach)
+        r = run(name, args.targets, args.seed, args.ideal, args.repeats, not args.no_approach, args.true_base)
         print(
             f"\n{name}: {r['n']} targets, {r['reached']} reached by the calibrated model, {r['kept']} kept, "
             f"{r['good']} run; calibration ({r['model']}) {r['t_cal']:.1f} s, validation mean {r['val_after']:.4f} mm"
@@ -285,6 +313,7 @@ def main(argv: list[str]) -> int:
             f"  commanded joints beyond +-{r['span']:g} deg (the calibrated span): {r['outside']} of {r['good']} "
             f"targets; prediction there {r['pred_outside']:.4f} mm, inside {r['pred_inside']:.4f} mm"
         )
+        print(f"  targets' frame: {FRAMES[r['frame']]} (the goals below)")
         for sides, label in (("random", "joints from random sides"), ("fixed", "joints from the calibration's side")):
             eu, ef, ep = r["figures"][sides]
             print(f"  {label}:")
@@ -293,7 +322,15 @@ def main(argv: list[str]) -> int:
             print(f"    prediction  mean {ep.mean():8.4f} mm  max {ep.max():8.4f} mm  (calibrated model vs truth)")
             print(
                 f"    unfiltered/filtered {eu.mean() / ef.mean():.3g}, filtered/prediction {ef.mean() / ep.mean():.3g}"
+                f" (unfiltered/prediction {eu.mean() / ep.mean():.3g}: what unfiltered/filtered can reach at most)"
             )
+        other, (ou, of, op) = r["other"]
+        print(f"  targets' frame: {FRAMES[other]}, joints from the calibration's side:")
+        print(
+            f"    unfiltered mean {ou.mean():.4f} mm, filtered mean {of.mean():.4f} mm, prediction mean "
+            f"{op.mean():.4f} mm: unfiltered/filtered {ou.mean() / of.mean():.3g}, filtered/prediction "
+            f"{of.mean() / op.mean():.3g}"
+        )
         eu, ef, ep = r["figures"]["fixed"]
         print("  goals, on joints from the calibration's side:")
         print(

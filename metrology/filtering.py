@@ -15,6 +15,17 @@ For each target (a flange pose in the controller's base frame):
 Both models are walked from their controller frames (:class:`metrology.robot.ControllerFrames`): the
 calibrated model's base in {S} and its measuring tool {E} are not used. No file I/O here; joint limits
 are checked by the caller with the drivers' target validation.
+
+**Where the targets' frame is.** Measurements of the tool cannot tell a turn of the robot's base about axis 1
+(or a shift along it) from a constant error of joint 1 (or of d1): ``base Rz(e) Rz(q1)`` is ``base Rz(q1 + e)``.
+A calibration puts such a constant wherever its parameterisation puts it (arcpose drops theta1 and d1, so the
+base takes it; a joint-error map with low orders over a limited span takes part of it), and the calibrated
+controller base frame (:func:`controller_base`) can be turned about axis 1 by the joints' constant lag
+(backlash on a one-sided approach, the mean of the transmission error over the calibrated span: thousandths of
+a degree, 0.1 mm at 1 m). Its predictions in {S} are right whatever the split. So the targets' frame must be
+registered in the same {S}: a user frame (fixture, workpiece) measured by the same tracker in the same set-up,
+brought into the controller base through the calibrated model (:func:`registered_frame`). A frame known only
+relative to the physical base (CAD, fiducials on the base) carries that turn as an error of its own.
 """
 
 from __future__ import annotations
@@ -35,6 +46,21 @@ SINGULAR_DEG = 2.0
 def frame_matrix(v: Array) -> Array:
     """4x4 of a 6-vector x, y, z (mm), roll, pitch, yaw (rad): ``Trans Rz(yaw) Ry(pitch) Rx(roll)``."""
     return transform(rpy_matrix(v[3:]), v[:3])
+
+
+def controller_base(model: RobotModel) -> Array:
+    """4x4 pose (mm) in {S} of the model's controller base frame: its base times ``controller.base``
+    (:class:`InputError` naming the field when the model has none)."""
+    c = model.controller
+    if c is None or c.base is None:
+        raise InputError(f"model {model.name!r}", "needs controller.base (where the controller's base frame lies)")
+    return frame_matrix(model.base) @ frame_matrix(c.base)
+
+
+def registered_frame(model: RobotModel, frame_s: Array) -> Array:
+    """A frame measured in {S} (4x4 mm, or (N, 4, 4): a user frame, a fixture, TCP targets) expressed in the
+    controller base frame of ``model`` as the calibrated model places it (see "Where the targets' frame is")."""
+    return invert(controller_base(model)) @ np.asarray(frame_s, dtype=float)
 
 
 def controller_chain(model: RobotModel, role: str) -> ik.Chain:
@@ -399,8 +425,10 @@ def tcp_residual(chain: ik.Chain, q: Array, targets_tcp: Array) -> Array:
 __all__ = [
     "SINGULAR_DEG",
     "FilterResult",
+    "controller_base",
     "controller_chain",
     "filter_configured",
     "filter_poses",
     "frame_matrix",
+    "registered_frame",
 ]
