@@ -1,14 +1,16 @@
 """``arcpose filter MODEL.json PROGRAM``: rewrite an offline program's targets for the calibrated robot.
 
     arcpose filter MODEL.json PROGRAM [-o OUT] [--report REPORT.json] [--controller-model M]
-        [--tcp X,Y,Z,ROLL,PITCH,YAW] [--frame [NAME=]X,Y,Z,ROLL,PITCH,YAW] [--start-joints-deg A,B,..]
+        [--tcp X,Y,Z,ROLL,PITCH,YAW] [--frame [NAME=]X,Y,Z,ROLL,PITCH,YAW]
+        [--tracker-frame [NAME=]X,Y,Z,ROLL,PITCH,YAW] [--start-joints-deg A,B,..]
         [--config-dat $config.dat]
         [--to cartesian|joints] [--skip-computed] [--skip-unreachable] [--joint-targets keep|nominal]
 
 PROGRAM: ``.json`` (arcpose.targets/1), ``.csv`` (target list), ``.script`` (URScript), ``.mod``/``.modx``/``.prg``
 (ABB RAPID) or ``.src`` (KUKA KRL: its ``.dat`` and ``$config.dat`` are read from beside it, ``--config-dat``
-names another; ``-o OUT.src`` writes ``OUT.dat`` beside). ``--tcp`` and
-``--frame`` are in mm and degrees (roll, pitch, yaw: R = Rz(yaw) Ry(pitch) Rx(roll)). ``--controller-model``:
+names another; ``-o OUT.src`` writes ``OUT.dat`` beside). ``--tcp``,
+``--frame`` (in the controller base) and ``--tracker-frame`` (measured in the calibration's {S}) are in mm and degrees
+(roll, pitch, yaw: R = Rz(yaw) Ry(pitch) Rx(roll)). ``--controller-model``:
 the kinematics the controller itself uses: a built-in name, an arcpose.robot/1 file, or (for Universal Robots,
 whose controllers apply their own factory calibration) the robot's calibration in the layout of the
 ``ur-kinematics`` export (``.yaml``). Default: the nominal built-in of the model's name.
@@ -57,6 +59,24 @@ def _six(text: str, what: str) -> np.ndarray:
     if len(v) != 6 or not all(math.isfinite(x) for x in v):
         raise InputError(what, f"expected six finite numbers x,y,z (mm),roll,pitch,yaw (deg), got {text!r}")
     return transform(rpy_matrix(np.radians(v[3:])), v[:3])
+
+
+def _registered(model: RobotModel, name: str, frame_s: np.ndarray) -> np.ndarray:
+    """A user frame measured in {S} in the controller base of the calibrated model; printed, for the
+    controller's own definition of the frame must hold the same value."""
+    import numpy as np
+
+    from metrology.filtering import registered_frame
+    from metrology.frames import matrix_rpy
+
+    f = registered_frame(model, frame_s)
+    v = np.concatenate([f[:3, 3], np.degrees(matrix_rpy(f[:3, :3]))])
+    print(
+        f"--tracker-frame {name or '(the list frame)'}: in the controller base {','.join(f'{x:.4f}' for x in v)} "
+        "(x,y,z mm, roll,pitch,yaw deg; the controller's frame must hold this value)",
+        file=sys.stderr,
+    )
+    return f
 
 
 def controller_model(arg: str | None, model: RobotModel) -> RobotModel:
@@ -118,6 +138,11 @@ def cmd_filter(args: argparse.Namespace) -> int:
         for f in args.frame or []:
             name, _, vals = f.rpartition("=")
             frames[name] = _six(vals, "--frame")
+        for f in args.tracker_frame or []:
+            name, _, vals = f.rpartition("=")
+            if name in frames:
+                raise InputError("--tracker-frame", f"frame {name!r} is given twice")
+            frames[name] = _registered(model, name, _six(vals, "--tracker-frame"))
         start = None
         if args.start_joints_deg:
             start = np.radians([float(x) for x in args.start_joints_deg.split(",")])
@@ -284,6 +309,13 @@ def register(subparsers) -> None:
         help="user frame the targets are given in, [NAME=]x,y,z,roll,pitch,yaw (mm, deg); NAME for URScript "
         "pose_trans(NAME, ...) frames, RAPID work objects not declared in the module, KRL's BASE_DATA[n]; "
         "repeatable",
+    )
+    f.add_argument(
+        "--tracker-frame",
+        action="append",
+        help="a user frame measured in the tracker frame {S} of the calibration, [NAME=]x,y,z,roll,pitch,yaw (mm, "
+        "deg), brought into the controller base through the calibrated model (which the tool cannot place about "
+        "axis 1 on its own: see the README); the value is printed for the controller's frame; repeatable",
     )
     f.add_argument("--config-dat", help="KRL: the $config.dat holding TOOL_DATA and BASE_DATA (default: beside)")
     f.add_argument("--start-joints-deg", help="joints the robot stands at before the program (UR: picks the branch)")
