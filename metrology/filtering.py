@@ -214,29 +214,43 @@ def _stood_at(q: Array, start: Array, resets: Array | None) -> Array:
 
 
 def _near_program(
-    model: RobotModel, solver: ik.Solver, targets: Array, start: Array, resets: Array | None, rounds: int = 3
+    model: RobotModel, solver: ik.Solver, targets: Array, start: Array, resets: Array | None, fixes: int = 8
 ) -> Array:
     """The controller's near-mode solutions (N, n) rad of a program's targets in order: what
     :func:`_near_sequence` of every refined solution gives (``anyway``: the nearest also beyond the limits,
     for the limit check to name), without refining all of them. The order is followed on the closed-form
-    starts, the choices are refined, and each is checked by :func:`_near_check` from the refined choice
-    before it; choices it changes are taken and checked again (``rounds`` times), else every solution."""
+    starts and the choices refined; :func:`_near_check` then checks every choice from the refined one before
+    it. The first one it changes is taken (exact: the ones before it are checked), the rest followed again from
+    there; after ``fixes`` such changes, every solution of the rest is refined."""
     cand = solver.starts(targets)
     n_t = len(targets)
     known = resets is not None and bool(np.isfinite(resets[1:]).all()) if n_t > 1 else True
     if known:  # a joint move before every target: each target's preceding joints are known
         prev = _stood_at(np.full(cand.shape[::2], np.nan), start, resets)
         return _near_check(model, solver, targets, start, prev, True, cand)
-    first = _near_sequence(model, cand, start, resets=resets)[0]
-    sol = solver.refine(targets, first, first)
-    q = np.where(sol.converged[:, None], sol.q, np.nan)
-    for _ in range(rounds):
-        checked = _near_check(model, solver, targets, start, _stood_at(q, start, resets), True, cand)
-        same = np.isnan(checked) == np.isnan(q)
-        if (same & (np.nan_to_num(np.abs(checked - q)) < 1e-12)).all():
+    q = np.full(cand.shape[::2], np.nan)
+    k0 = 0  # rows before k0 are checked
+    here = np.asarray(start, dtype=float)  # where the robot stands before row k0
+    for _ in range(fixes + 1):
+        part = None if resets is None else resets[k0:]
+        first = _near_sequence(model, cand[k0:], here, resets=part)[0]
+        sol = solver.refine(targets[k0:], first, first)
+        q[k0:] = np.where(sol.converged[:, None], sol.q, np.nan)
+        prev = _stood_at(q[k0:], here, part)
+        checked = _near_check(model, solver, targets[k0:], here, prev, True, cand[k0:])
+        same = (np.isnan(checked) == np.isnan(q[k0:])).all(axis=1)
+        same &= (np.nan_to_num(np.abs(checked - q[k0:])) < 1e-12).all(axis=1)
+        if same.all():
             return q
-        q = checked
-    return _near_sequence(model, solver.solutions(targets), start, resets=resets, anyway=True)[0]
+        k = k0 + int(np.argmin(same))
+        q[k] = checked[k - k0]
+        here = q[k] if np.isfinite(q[k]).all() else prev[k - k0]
+        k0 = k + 1
+        if k0 == n_t:
+            return q
+    part = None if resets is None else resets[k0:]
+    q[k0:] = _near_sequence(model, solver.solutions(targets[k0:]), here, resets=part, anyway=True)[0]
+    return q
 
 
 def filter_poses(

@@ -49,12 +49,16 @@ def test_near_program_chooses_what_every_refined_solution_gives(resets):
     np.testing.assert_allclose(fast, exact, atol=1e-9)
 
 
-def test_near_mode_filter_refines_about_one_solution_per_target(monkeypatch):
-    """The filter's Newton work in near mode: about two solves per target (the controller's choice of the
-    original, the calibrated model's, the check of the filtered one), not one per closed-form solution (8)."""
+@pytest.mark.parametrize("approach", [True, False])
+def test_near_mode_filter_refines_about_one_solution_per_target(monkeypatch, approach):
+    """The filter's Newton work in near mode: a few solves per target (the controller's choice of the
+    original and its check, the calibrated model's, the check of the filtered one), not one per closed-form
+    solution (8); with or without a joint move before each target (without, each choice depends on the one
+    before: a changed choice is followed again from there, not checked round after round)."""
     ctrl, rng = _factory_ur()
     cal = replace(ctrl, links=ctrl.links + rng.normal(0.0, 1e-3, ctrl.links.shape))
     _, targets, q = _program(ctrl, rng, 200)
+    resets = q + 0.05 if approach else None
     rows = []
     newton = ik.newton
 
@@ -63,9 +67,9 @@ def test_near_mode_filter_refines_about_one_solution_per_target(monkeypatch):
         return newton(chain, tg, start, **kw)
 
     monkeypatch.setattr(ik, "newton", counting)
-    res = filtering.filter_poses(cal, ctrl, targets, start=q[0], resets=q + 0.05)
+    res = filtering.filter_poses(cal, ctrl, targets, start=q[0], resets=resets)
     assert res.kept.mean() > 0.95
-    assert sum(rows) <= 4 * len(targets)  # every solution refined: >= 8 per target for the original alone
+    assert sum(rows) <= 5 * len(targets)  # every solution refined: >= 8 per target for the original alone
 
 
 def test_chain_walk_is_the_shared_forward_kinematics():
