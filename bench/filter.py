@@ -257,12 +257,22 @@ def run(
     d = np.linalg.inv(base_ctrl) @ frame_matrix(cal.base) @ frame_matrix(cal.controller.base)
     base_turn = np.degrees(log_so3(d[:3, :3]))
     outside = (np.degrees(np.abs(q_filt[good])) > span + 1e-6).any(axis=1)
+    # joint 1's constant lag (truth) and what of its error the calibrated map leaves, over the calibrated span
+    qd = np.linspace(-span, span, 161)
+    q1 = np.c_[qd, np.zeros((len(qd), 5))]
+    lag1 = float(joints.backlash_offset_deg(np.ones((1, 6)))[0, 0])
+    true_e1 = joints.transmission_deg(q1)[:, 0] + lag1
+    maps = [m for m in (cal.joint_errors.maps if cal.joint_errors is not None else ()) if m.joint == 1]
+    map_e1 = np.degrees(maps[0].error(np.radians(qd))) if maps else np.zeros_like(qd)
     e_pred = figures["fixed"][2]
     return {
         "frame": main_frame,
         "other": (other, figures_other),
         "base_turn_deg": base_turn,
         "base_shift_mm": d[:3, 3],
+        "lag1_deg": lag1,
+        "left1_deg": float((true_e1 - map_e1).mean()),
+        "orders1": maps[0].harmonics if maps else (),
         "outside": int(outside.sum()),
         "pred_inside": float(e_pred[~outside].mean()) if (~outside).any() else float("nan"),
         "pred_outside": float(e_pred[outside].mean()) if outside.any() else float("nan"),
@@ -308,6 +318,11 @@ def main(argv: list[str]) -> int:
         print(
             f"  calibrated controller base against the true one: turned {t[0]:+.4f} {t[1]:+.4f} {t[2]:+.4f} deg "
             f"(x y z), shifted {np.linalg.norm(r['base_shift_mm']):.4f} mm"
+        )
+        orders = ", ".join(f"{h:g}" for h in r["orders1"]) or "none"
+        print(
+            f"  joint 1: lag of the truth on the calibration's approach side {r['lag1_deg']:+.4f} deg; its error map "
+            f"(orders {orders}) leaves of the truth over +-{r['span']:g} deg a mean of {r['left1_deg']:+.4f} deg"
         )
         print(
             f"  commanded joints beyond +-{r['span']:g} deg (the calibrated span): {r['outside']} of {r['good']} "
