@@ -15,6 +15,17 @@ For each target (a flange pose in the controller's base frame):
 Both models are walked from their controller frames (:class:`metrology.robot.ControllerFrames`): the
 calibrated model's base in {S} and its measuring tool {E} are not used. No file I/O here; joint limits
 are checked by the caller with the drivers' target validation.
+
+**Where the targets' frame is.** Measurements of the tool cannot tell a turn of the robot's base about axis 1
+(or a shift along it) from a constant error of joint 1 (or of d1): ``base Rz(e) Rz(q1)`` is ``base Rz(q1 + e)``.
+A calibration puts such a constant wherever its parameterisation puts it (arcpose drops theta1 and d1, so the
+base takes it; a joint-error map with low orders over a limited span takes part of it), and the calibrated
+controller base frame (:func:`controller_base`) can be turned about axis 1 by the joints' constant lag
+(backlash on a one-sided approach, the mean of the transmission error over the calibrated span: thousandths of
+a degree, 0.1 mm at 1 m). Its predictions in {S} are right whatever the split. So the targets' frame must be
+registered in the same {S}: a user frame (fixture, workpiece) measured by the same tracker in the same set-up,
+brought into the controller base through the calibrated model (:func:`registered_frame`). A frame known only
+relative to the physical base (CAD, fiducials on the base) carries that turn as an error of its own.
 """
 
 from __future__ import annotations
@@ -35,6 +46,21 @@ SINGULAR_DEG = 2.0
 def frame_matrix(v: Array) -> Array:
     """4x4 of a 6-vector x, y, z (mm), roll, pitch, yaw (rad): ``Trans Rz(yaw) Ry(pitch) Rx(roll)``."""
     return transform(rpy_matrix(v[3:]), v[:3])
+
+
+def controller_base(model: RobotModel) -> Array:
+    """4x4 pose (mm) in {S} of the model's controller base frame: its base times ``controller.base``
+    (:class:`InputError` naming the field when the model has none)."""
+    c = model.controller
+    if c is None or c.base is None:
+        raise InputError(f"model {model.name!r}", "needs controller.base (where the controller's base frame lies)")
+    return frame_matrix(model.base) @ frame_matrix(c.base)
+
+
+def registered_frame(model: RobotModel, frame_s: Array) -> Array:
+    """A frame measured in {S} (4x4 mm, or (N, 4, 4): a user frame, a fixture, TCP targets) expressed in the
+    controller base frame of ``model`` as the calibrated model places it (see "Where the targets' frame is")."""
+    return invert(controller_base(model)) @ np.asarray(frame_s, dtype=float)
 
 
 def controller_chain(model: RobotModel, role: str) -> ik.Chain:
@@ -89,12 +115,18 @@ def _follow_turns(model: RobotModel, q: Array) -> None:
 
 
 def _near_sequence(
-    model: RobotModel, sols: Array, start: Array, prev: Array | None = None, resets: Array | None = None
+    model: RobotModel,
+    sols: Array,
+    start: Array,
+    prev: Array | None = None,
+    resets: Array | None = None,
+    anyway: bool = False,
 ) -> tuple[Array, Array]:
     """Follow the program: of the solutions (N, K, n) of each target, the one nearest the joints before it
-    (within the limits). ``prev`` (N, n): those joints when known (verification); else the previous choice
-    (``start`` first), or ``resets[k]`` where a joint move put the robot there (finite rows). Returns the
-    choices (N, n) and how much farther the next nearest solution lies (N,) rad (inf: none)."""
+    (within the limits). ``prev`` (N, n): those joints when known (verification; ``anyway``: where none is
+    within the limits, the nearest anyway, as without ``prev``); else the previous choice (``start`` first),
+    or ``resets[k]`` where a joint move put the robot there (finite rows). Returns the choices (N, n) and how
+    much farther the next nearest solution lies (N,) rad (inf: none)."""
     n_t = len(sols)
     out = np.full((n_t, sols.shape[2]), np.nan)
     margin = np.full(n_t, np.inf)
@@ -105,12 +137,16 @@ def _near_sequence(
         w = sols + two_pi * np.round((prev[:, None] - sols) / two_pi)
         w = np.where(w > hi, w - two_pi, np.where(w < lo, w + two_pi, w))
         d = np.linalg.norm(w - prev[:, None], axis=2)
-        d = np.where(np.isnan(d) | ~np.all((w >= lo) & (w <= hi), axis=2), np.inf, d)
+        d = np.where(np.isnan(d), np.inf, d)
+        inside = np.all((w >= lo) & (w <= hi), axis=2)
+        d = np.where(inside | (anyway & ~inside.any(axis=1, keepdims=True)), d, np.inf)
         best = d.argmin(axis=1)
         out = w[np.arange(n_t), best]
         ds = np.sort(d, axis=1)
         out[~np.isfinite(ds[:, 0])] = np.nan
-        margin = ds[:, 1] - ds[:, 0] if ds.shape[1] > 1 else margin
+        if ds.shape[1] > 1:
+            with np.errstate(invalid="ignore"):  # inf - inf where no solution is within reach
+                margin = ds[:, 1] - ds[:, 0]
         return out, np.where(np.isnan(margin), np.inf, margin)
     for k in range(n_t):
         if resets is not None and np.isfinite(resets[k]).all():
@@ -136,19 +172,84 @@ def _near_sequence(
 AMBIGUOUS = 4.0  # another start this near (in units of the chosen start's own error): choose from refined solutions
 
 
-def _near_check(model: RobotModel, solver: ik.Solver, targets: Array, start: Array, prev: Array) -> Array:
+def _near_check(
+    model: RobotModel,
+    solver: ik.Solver,
+    targets: Array,
+    start: Array,
+    prev: Array,
+    anyway: bool = False,
+    starts: Array | None = None,
+) -> Array:
     """The controller's near-mode solutions (N, n) rad of targets whose preceding joints ``prev`` (N, n) are
-    known, cheaply: the nearest of the closed-form starts, refined once. Where that refinement fails, or another
-    start lies almost as near (within ``AMBIGUOUS`` times the chosen start's error, ~0 for a model the closed
-    form is exact for), the nearest of every refined solution, as :func:`_near_sequence` gives it."""
-    pick, margin = _near_sequence(model, solver.starts(targets), start, prev)
+    known, cheaply: the nearest of the closed-form starts (``starts``, else computed), refined once. Where that
+    refinement fails, or another start lies almost as near (within ``AMBIGUOUS`` times the chosen start's
+    error, ~0 for a model the closed form is exact for), the nearest of every refined solution, as
+    :func:`_near_sequence` gives it (``anyway``: passed on)."""
+    cand = solver.starts(targets) if starts is None else starts
+    pick, margin = _near_sequence(model, cand, start, prev, anyway=anyway)
     sol = solver.refine(targets, pick, pick)
     q = np.where(sol.converged[:, None], sol.q, np.nan)
     err = np.linalg.norm(np.nan_to_num(q - pick, nan=np.inf), axis=1)
     bad = np.isfinite(pick).all(axis=1) & (~np.isfinite(err) | (margin <= AMBIGUOUS * err + 1e-9))
     if bad.any():
         rows = np.flatnonzero(bad)
-        q[rows] = _near_sequence(model, solver.solutions(targets[rows]), start, prev[rows])[0]
+        q[rows] = _near_sequence(model, solver.solutions(targets[rows]), start, prev[rows], anyway=anyway)[0]
+    return q
+
+
+def _stood_at(q: Array, start: Array, resets: Array | None) -> Array:
+    """(N, n): the joints the robot stands at before each target of a program whose chosen joints are ``q``
+    (NaN rows: the target was skipped and the robot stayed), from ``start``, and ``resets`` rows (finite)
+    where a joint move just before a target put it there."""
+    prev = np.empty_like(q)
+    here = np.asarray(start, dtype=float)
+    for k in range(len(q)):
+        if resets is not None and np.isfinite(resets[k]).all():
+            here = resets[k]
+        prev[k] = here
+        if np.isfinite(q[k]).all():
+            here = q[k]
+    return prev
+
+
+def _near_program(
+    model: RobotModel, solver: ik.Solver, targets: Array, start: Array, resets: Array | None, fixes: int = 8
+) -> Array:
+    """The controller's near-mode solutions (N, n) rad of a program's targets in order: what
+    :func:`_near_sequence` of every refined solution gives (``anyway``: the nearest also beyond the limits,
+    for the limit check to name), without refining all of them. The order is followed on the closed-form
+    starts and the choices refined; :func:`_near_check` then checks every choice from the refined one before
+    it. The first one it changes is taken (exact: the ones before it are checked), the rest followed again from
+    there; after ``fixes`` such changes, every solution of the rest is refined."""
+    cand = solver.starts(targets)
+    n_t = len(targets)
+    known = resets is not None and bool(np.isfinite(resets[1:]).all()) if n_t > 1 else True
+    if known:  # a joint move before every target: each target's preceding joints are known
+        prev = _stood_at(np.full(cand.shape[::2], np.nan), start, resets)
+        return _near_check(model, solver, targets, start, prev, True, cand)
+    q = np.full(cand.shape[::2], np.nan)
+    k0 = 0  # rows before k0 are checked
+    here = np.asarray(start, dtype=float)  # where the robot stands before row k0
+    for _ in range(fixes + 1):
+        part = None if resets is None else resets[k0:]
+        first = _near_sequence(model, cand[k0:], here, resets=part)[0]
+        sol = solver.refine(targets[k0:], first, first)
+        q[k0:] = np.where(sol.converged[:, None], sol.q, np.nan)
+        prev = _stood_at(q[k0:], here, part)
+        checked = _near_check(model, solver, targets[k0:], here, prev, True, cand[k0:])
+        same = (np.isnan(checked) == np.isnan(q[k0:])).all(axis=1)
+        same &= (np.nan_to_num(np.abs(checked - q[k0:])) < 1e-12).all(axis=1)
+        if same.all():
+            return q
+        k = k0 + int(np.argmin(same))
+        q[k] = checked[k - k0]
+        here = q[k] if np.isfinite(q[k]).all() else prev[k - k0]
+        k0 = k + 1
+        if k0 == n_t:
+            return q
+    part = None if resets is None else resets[k0:]
+    q[k0:] = _near_sequence(model, solver.solutions(targets[k0:]), here, resets=part, anyway=True)[0]
     return q
 
 
@@ -195,7 +296,7 @@ def filter_poses(
         # the branch the controller takes for the original targets, in program order; the calibrated model's
         # solution on it by Newton from the controller's (its own nearest solution where the controller has none)
         start = np.zeros(n) if start is None else np.asarray(start, dtype=float)
-        q_ctrl = _near_sequence(controller, solver.solutions(targets), start, resets=resets)[0]
+        q_ctrl = _near_program(controller, solver, targets, start, resets)
         miss = ~np.isfinite(q_ctrl).all(axis=1)
         seed = q_ctrl.copy()
         if miss.any():
@@ -338,8 +439,10 @@ def tcp_residual(chain: ik.Chain, q: Array, targets_tcp: Array) -> Array:
 __all__ = [
     "SINGULAR_DEG",
     "FilterResult",
+    "controller_base",
     "controller_chain",
     "filter_configured",
     "filter_poses",
     "frame_matrix",
+    "registered_frame",
 ]
