@@ -106,6 +106,9 @@ class Settings(BaseSettings):
     # leaves the job measuring); "thread", a thread of the API's process (an app embedded in a
     # test or a script, where nothing forks).
     worker: Literal["process", "thread"] = "process"
+    # The worker's nice value: the robot's moves and measurements come before HTTP traffic on a
+    # busy machine. Below 0 needs CAP_SYS_NICE (root); refused, the worker keeps the API's and logs it.
+    worker_nice: int = Field(-5, ge=-20, le=19)
 
     @classmethod
     def settings_customise_sources(

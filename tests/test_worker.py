@@ -164,6 +164,15 @@ def test_the_socket_is_private_and_a_hostile_local_client_cannot_break_the_worke
         assert c.get("/v1/ready").status_code == 200
 
 
+def test_the_worker_takes_its_priority_over_the_api(server) -> None:
+    srv = server(real_time_factor=RTF, worker_nice=-3)
+    worker = srv.worker_pid()
+    api_nice = os.getpriority(os.PRIO_PROCESS, srv.pid)
+    allowed = os.geteuid() == 0
+    assert os.getpriority(os.PRIO_PROCESS, worker) == (-3 if allowed else api_nice)
+    assert api_nice == 0
+
+
 def test_a_long_data_folder_puts_the_socket_in_a_private_folder(tmp_path: Path) -> None:
     deep = tmp_path / ("d" * 60) / ("e" * 60)
     paths = protocol.paths_for(deep, "cell-1")

@@ -268,6 +268,15 @@ async def serve(settings: Settings) -> int:
         store.close()
 
 
+def set_priority(nice: int) -> int:
+    """Give this process the nice value ``nice`` if the system allows it; the value it has after."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except PermissionError:
+        log.warning("the worker may not take nice %d (needs CAP_SYS_NICE): it keeps the API's", nice)
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def fork_worker(settings: Settings) -> int | None:
     """Fork the cell's worker unless a live one holds the lock: the child's pid, or ``None`` (the
     API attaches to the worker that runs). Call before any thread starts (``arcpose serve`` does)."""
@@ -280,6 +289,7 @@ def fork_worker(settings: Settings) -> int | None:
         code = 1
         try:
             logging.basicConfig(level=logging.INFO, format="worker %(process)d %(levelname)s %(name)s: %(message)s")
+            set_priority(settings.worker_nice)
             code = asyncio.run(serve(settings))
         except BaseException:  # noqa: BLE001 - reported; the exit status says it failed
             log.exception("the worker failed")
