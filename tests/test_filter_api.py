@@ -110,3 +110,44 @@ def test_krl_program_with_its_companions(filter_api):
     assert out["report"]["summary"]["filtered"] == 5 and set(out["files"]) == {"weld.src", "weld.dat", "$config.dat"}
     assert out["files"]["weld.dat"] != DAT and out["files"]["$config.dat"] == CONFIG
     assert out["program"] == out["files"]["weld.src"] != SRC
+
+
+def test_a_tracker_frame_is_the_frame_registered_through_the_model(filter_api):
+    """``tracker_frames``: a frame measured in {S} filters as ``frames`` with its value in the controller base
+    (the calibrated model's), and that value comes back in ``registered_frames``."""
+    from scipy.spatial.transform import Rotation
+    from test_filter_registration import _in_s
+
+    from metrology.filtering import registered_frame
+    from metrology.frames import matrix_rpy
+    from service.programs.base import frame_from
+    from service.store import Store
+
+    client, ids = filter_api
+    store = Store(client.app.state.ctx.settings.database_url, migrate=False)
+    model = model_from_dict(store.get_model(ids["cal"])["model"])
+    store.close()
+    six = {"xyz_mm": [500.0, -300.0, 250.0], "rpy_deg": [3.0, -2.0, 20.0]}
+    frame_s = frame_from(six["xyz_mm"], six["rpy_deg"])
+    q = np.array([[0.3, -1.2, 1.4, -1.6, -1.4, 0.4], [0.1, -1.0, 1.2, -1.9, -1.6, 0.2]])
+    local = np.linalg.inv(frame_s) @ _in_s(model, q)  # reachable targets, in the measured frame
+    rows = "id,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
+    for k, t in enumerate(local):
+        x, y, z, w = Rotation.from_matrix(t[:3, :3]).as_quat()
+        rows += f"P{k},{t[0, 3]:.6f},{t[1, 3]:.6f},{t[2, 3]:.6f},{w:.9f},{x:.9f},{y:.9f},{z:.9f}\n"
+    body = {"filename": "t.csv", "program": rows, "start_joints_deg": [0, -60, 70, -100, -80, 20]}
+    r = client.post(f"/v1/models/{ids['cal']}/filter", json={**body, "tracker_frames": {"": six}})
+    assert r.status_code == 200, r.text
+    got = r.json()
+    reg = registered_frame(model, frame_s)
+    np.testing.assert_allclose(got["registered_frames"][""]["xyz_mm"], reg[:3, 3], atol=1e-9)
+    by_hand = {"xyz_mm": reg[:3, 3].tolist(), "rpy_deg": np.degrees(matrix_rpy(reg[:3, :3])).tolist()}
+    r2 = client.post(f"/v1/models/{ids['cal']}/filter", json={**body, "frames": {"": by_hand}})
+    assert got["program"] is not None, got["report"]["refused"]
+    assert r2.status_code == 200 and r2.json()["program"] == got["program"]
+    assert (
+        got["program"]
+        != client.post(f"/v1/models/{ids['cal']}/filter", json={**body, "frames": {"": six}}).json()["program"]
+    )
+    r3 = client.post(f"/v1/models/{ids['cal']}/filter", json={**body, "frames": {"": six}, "tracker_frames": {"": six}})
+    assert r3.status_code == 422 and "tracker_frames" in r3.text

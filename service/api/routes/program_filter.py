@@ -20,6 +20,8 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 from metrology.errors import InputError
+from metrology.filtering import registered_frame
+from metrology.frames import matrix_rpy
 from metrology.robot import builtin_model, builtin_models, model_from_dict
 from service.api.body import JsonBody, request_body
 from service.api.deps import Ctx, Reader
@@ -57,6 +59,12 @@ class FilterIn(BaseModel):
     to: Literal["cartesian", "joints"] = "cartesian"
     tcp: FrameIn | None = Field(None, description="the TCP in the flange (replaces the program's)")
     frames: dict[str, FrameIn] = Field(default_factory=dict, description="user frames by name ('' for a CSV list)")
+    tracker_frames: dict[str, FrameIn] = Field(
+        default_factory=dict,
+        description="user frames measured in the calibration's tracker frame {S}, by name: brought into the "
+        "controller base through the calibrated model (as `arcpose filter --tracker-frame`); the answer's "
+        "registered_frames gives the value each must hold in the controller",
+    )
     start_joints_deg: list[float] | None = None
     skip_computed: bool = False
     skip_unreachable: bool = False
@@ -69,6 +77,9 @@ class FilterOut(BaseModel):
         None, description="every file of the program rewritten, by name (KRL: the .src and its .dat); null when refused"
     )
     report: dict[str, Any] = Field(description="arcpose.filter_report/1")
+    registered_frames: dict[str, FrameIn] = Field(
+        default_factory=dict, description="each tracker frame in the controller base (mm, deg roll-pitch-yaw)"
+    )
 
 
 def _frame(f: FrameIn) -> np.ndarray:
@@ -76,6 +87,10 @@ def _frame(f: FrameIn) -> np.ndarray:
     if not all(np.isfinite(vals)):
         raise InputError("frame", "numbers must be finite")
     return frame_from(f.xyz_mm, f.rpy_deg)
+
+
+def _rpy_deg(f: np.ndarray) -> list[float]:
+    return np.degrees(matrix_rpy(f[:3, :3])).tolist()
 
 
 @router.post(
@@ -120,10 +135,17 @@ async def filter_program(
             start = np.radians(body.start_joints_deg)
             if len(start) != ctrl.n_joints or not np.isfinite(start).all():
                 raise InputError("start_joints_deg", f"expected {ctrl.n_joints} finite joint angles")
+        frames = {k: _frame(v) for k, v in body.frames.items()}
+        registered = {}
+        for name, f in body.tracker_frames.items():
+            if name in frames:
+                raise InputError("tracker_frames", f"frame {name!r} is given in frames too")
+            frames[name] = registered_frame(model, _frame(f))
+            registered[name] = {"xyz_mm": frames[name][:3, 3].tolist(), "rpy_deg": _rpy_deg(frames[name])}
         opt = filtering.Options(
             to=body.to,
             tcp=_frame(body.tcp) if body.tcp is not None else None,
-            frames={k: _frame(v) for k, v in body.frames.items()},
+            frames=frames,
             start_joints=start,
             skip_computed=body.skip_computed,
             skip_unreachable=body.skip_unreachable,
@@ -134,6 +156,6 @@ async def filter_program(
             out = filtering.filter_program(model, ctrl, body.filename, body.program, opt)
         except ProgramError as exc:
             raise Problem(422, str(exc), "Malformed program") from None
-        return {"program": out.text, "files": out.files, "report": out.report()}
+        return {"program": out.text, "files": out.files, "report": out.report(), "registered_frames": registered}
 
     return await run_in_threadpool(work)
