@@ -11,6 +11,8 @@ from sqlalchemy import func, select, update
 from service.store.models import Audit, Event, Job, Model, Point, Pose, Result
 from service.store.rows import check_text, iso, now
 
+POINTS, POSES, JOBS, EVENTS = Point.__table__, Pose.__table__, Job.__table__, Event.__table__
+
 
 class Records:
     """Methods of :class:`service.store.Store` (which holds ``session`` and ``dialect``)."""
@@ -20,29 +22,34 @@ class Records:
         """Store one engine event (a point, a pose or anything else) with its row, and the job's
         progress, in one transaction. Returns the event id, which is the SSE id."""
         t = now()
+        # Core statements on the session's connection: a point is stored while the robot waits, and
+        # the ORM's unit of work took twice the CPU of the statements themselves.
         with self.session() as s, s.begin():
+            conn = s.connection()
             if kind == "point":
-                s.add(
-                    Point(
-                        job_id=job_id,
-                        set=data["set"],
-                        sweep=data["sweep"],
-                        point=data["point"],
-                        pass_=data["pass"],
-                        attempt=data["attempt"],
-                        joints_deg=data["joints_deg"],
-                        xyz_mm=data["xyz_mm"],
-                        measured_at=t,
-                    )
+                conn.execute(
+                    POINTS.insert(),
+                    {
+                        "job_id": job_id,
+                        "set": data["set"],
+                        "sweep": data["sweep"],
+                        "point": data["point"],
+                        "pass": data["pass"],
+                        "attempt": data["attempt"],
+                        "joints_deg": data["joints_deg"],
+                        "xyz_mm": data["xyz_mm"],
+                        "measured_at": t,
+                    },
                 )
             elif kind == "pose":
-                s.add(Pose(job_id=job_id, set=data["set"], sweep=data["sweep"], pass_=data["pass"], data=data))
+                conn.execute(
+                    POSES.insert(),
+                    {"job_id": job_id, "set": data["set"], "sweep": data["sweep"], "pass": data["pass"], "data": data},
+                )
             if progress is not None:
-                s.execute(update(Job).where(Job.id == job_id).values(progress=progress, updated_at=t))
-            ev = Event(job_id=job_id, kind=kind, data=data, created_at=t)
-            s.add(ev)
-            s.flush()
-            return ev.id
+                conn.execute(JOBS.update().where(JOBS.c.id == job_id), {"progress": progress, "updated_at": t})
+            row = {"job_id": job_id, "kind": kind, "data": data, "created_at": t}
+            return int(conn.execute(EVENTS.insert(), row).inserted_primary_key[0])
 
     def points(self, job_id: str, limit: int = 1000, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
         with self.session() as s:
