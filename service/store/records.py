@@ -15,17 +15,16 @@ POINTS, POSES, JOBS, EVENTS = Point.__table__, Pose.__table__, Job.__table__, Ev
 
 
 class Records:
-    """Methods of :class:`service.store.Store` (which holds ``session`` and ``dialect``)."""
+    """Methods of :class:`service.store.Store` (which holds ``engine``, ``session`` and ``dialect``)."""
 
     # -- what a running job produces ---------------------------------------------------------
     def record(self, job_id: str, kind: str, data: dict[str, Any], progress: dict[str, Any] | None = None) -> int:
         """Store one engine event (a point, a pose or anything else) with its row, and the job's
         progress, in one transaction. Returns the event id, which is the SSE id."""
         t = now()
-        # Core statements on the session's connection: a point is stored while the robot waits, and
+        # Core statements on a connection of its own: a point is stored while the robot waits, and
         # the ORM's unit of work took twice the CPU of the statements themselves.
-        with self.session() as s, s.begin():
-            conn = s.connection()
+        with self.engine.begin() as conn:
             if kind == "point":
                 conn.execute(
                     POINTS.insert(),
