@@ -96,6 +96,7 @@ def test_a_worker_crash_is_reported_and_its_job_left_interrupted_with_nothing_mo
     with srv.client() as c:
         ready = c.get("/v1/ready")
         assert ready.status_code == 503 and "robot is disconnected" in ready.json()["detail"]
+        assert "the worker process has ended" in ready.json()["detail"]
         cell = c.get("/v1/cell").json()
         assert cell["robot"]["state"] == "disconnected" and cell["current_job"] is None
         assert c.get("/v1/health").status_code == 200  # the API itself stays up

@@ -42,6 +42,8 @@ def ready(request: Request, ctx: Ctx, _: Reader):
     down = [name for name, ok in (("database", db), ("robot", robot_ok), ("tracker", tracker_ok)) if not ok]
     states = {"robot": d["robot"]["state"], "tracker": d["tracker"]["state"], "database": "unreachable"}
     detail = "not ready: " + ", ".join(f"{n} is {states[n]}" for n in down)
+    if "worker" in d:  # the cell's worker process is not answering, or has ended
+        detail += f" ({d['worker']})"
     return problem_response(request, 503, detail, **body.model_dump())
 
 
