@@ -22,14 +22,21 @@ see :mod:`metrology.iso9283`):
   ``D_aj = a_Aj - a_Bj``, ``AD_a = mean(D_a) - (a_cA - a_cB)``, ``RD_a = 3 S_Da``.
 
 **Uncertainty** (k = 2): a parametric bootstrap of the measurement. The attained poses are the measured ones
-with their scatter about the barycentre shrunk to what the measurement noise leaves of it (the sample
-covariance less the noise covariance, for position and orientation; the sample covariance drawn within its own
-uncertainty for each draw), a stand-in for the true ones; each draw adds the
-measurement noise of every pose (its covariance: the tracker's noise model, or the arc fit's covariance) and
-one error of the tracker-to-base relation shared by all (its covariance), and recomputes every characteristic.
-``U`` is the 95.45 % quantile of ``|draw - stand-in|``: k = 2 for a Gaussian error, and it covers the bias the
-noise adds to the scatter characteristics (RP, vAP, RD), which is reported as ``noise`` (the mean of
-``draw - stand-in``): the measurement noise's own contribution.
+with their scatter about the barycentre shrunk to what the measurement noise leaves of it, block by block
+(position, orientation), a stand-in for the true ones (:func:`_stand_ins`); each draw adds the measurement noise
+of every pose (its covariance: the tracker's noise model, or the arc fit's covariance) and one error of the
+tracker-to-base relation shared by all (its covariance), and recomputes every characteristic. ``U`` is the
+95.45 % quantile of ``|draw - stand-in|``: k = 2 for a Gaussian error, and it covers the bias the noise adds to
+the scatter characteristics (RP, vAP, RD), which is reported as ``noise`` (the mean of ``draw - stand-in``): the
+measurement noise's own contribution.
+
+That bias depends on the true scatter, which is known only within its own uncertainty, and it is largest, and
+changes fastest, where the true scatter is small against the noise (RP of orientation from the arc fit). So the
+true scatter is a nuisance parameter, and ``U`` is the largest of the quantiles at two of its values: the
+estimate and the lower end of its k = 2 interval (where the bias is largest): the maximum over a confidence set
+of the nuisance (R. L. Berger, D. D. Boos, J. Am. Stat. Assoc. 89 (1994) 1012). Taking the estimate alone
+under-covers once the noise dominates: the positive part of a noisy "sample covariance less noise" is biased
+upwards, hence the bias the noise adds is underestimated (bench/iso9283.py: RP covered 88-91 %).
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ from metrology.frames import Array, log_so3, skew
 
 COVERAGE = math.erf(2.0 / math.sqrt(2.0))  # 0.9545: k = 2
 DRAWS = 2000
+NUISANCE_K = 2.0  # the least true scatter the bootstrap is run at: the lower end of its k = 2 interval
 ROT = ("a", "b", "c")
 
 
@@ -135,31 +143,38 @@ def _sym_root(m: Array, inverse: bool = False) -> Array:
     return (v * r[..., None, :]) @ np.swapaxes(v, -1, -2)
 
 
-def _stand_ins(dev: Array, cov: Array, rng: np.random.Generator, draws: int) -> Array:
-    """(draws, n, 6) stand-ins for the true deviations: their scatter about the mean carried, block by block
-    (position, orientation), from the sample covariance to the sample covariance less the mean noise covariance
-    (projected onto the positive semi-definite matrices). That difference is uncertain (a sample covariance of n
-    poses scatters by about sqrt(2 / (n - 1)) of itself), so each draw scales the sample covariance by its own
-    factor: U then also covers the uncertainty of the bias the noise adds."""
+def _stand_ins(dev: Array, cov: Array, k: float) -> Array:
+    """(n, 6) stand-ins for the true deviations: their scatter about the mean carried, block by block (position,
+    orientation), from the sample covariance ``s`` to an estimate of the true poses' own scatter.
+
+    In coordinates whitened by the mean noise covariance ``C`` (noise covariance I), take the eigenvalues ``mu``
+    of ``s``. Given the true poses, the sample variance along a direction is the true one ``lam`` plus twice the
+    cross term plus the noise's: mean ``lam + 1``, variance ``(4 lam + 2) / (n - 1)`` (the cross term's
+    ``4 lam / (n - 1)``, the noise's ``2 / (n - 1)``; the true poses are the measurand, so their own sampling
+    spread does not enter). The true scatter along that direction is taken as
+    ``max(0, mu - 1 - k sqrt((4 max(mu - 1, 0) + 2) / (n - 1)))``: ``k = 0`` the estimate, ``k = 2`` the lower
+    end of its k = 2 interval."""
     n = len(dev)
     mean = dev.mean(axis=0)
     x = dev - mean
-    out = np.broadcast_to(dev, (draws, n, 6)).copy()
+    out = np.array(dev, dtype=float)
     if n < 2:
         return out
-    rel = math.sqrt(2.0 / (n - 1))
     for block in (slice(0, 3), slice(3, 6)):
         xb = x[:, block]
         if not np.all(np.isfinite(xb)):
             continue
         s = xb.T @ xb / (n - 1)
         noise = np.nan_to_num(cov[:, block, block]).mean(axis=0)
-        scale = np.clip(1.0 + rel * rng.standard_normal(draws), 0.0, None)
-        target = scale[:, None, None] * s - noise
-        w, v = np.linalg.eigh(target)
-        target = (v * np.clip(w, 0.0, None)[:, None, :]) @ np.swapaxes(v, -1, -2)
-        a = _sym_root(s, inverse=True) @ _sym_root(target)  # (draws, 3, 3)
-        out[:, :, block] = mean[block] + np.einsum("nj,djk->dnk", xb, a)
+        if not np.any(noise):
+            continue
+        root, inv_root = _sym_root(noise), _sym_root(noise, inverse=True)
+        mu, v = np.linalg.eigh(inv_root @ s @ inv_root)
+        lam = mu - 1.0
+        lam = np.clip(lam - k * np.sqrt((4.0 * np.clip(lam, 0.0, None) + 2.0) / (n - 1)), 0.0, None)
+        target = root @ ((v * lam) @ v.T) @ root
+        a = _sym_root(s, inverse=True) @ _sym_root(target)
+        out[:, block] = mean[block] + xb @ a
     return out
 
 
@@ -189,27 +204,26 @@ def estimate(
     """Every characteristic ``fn`` computes from the samples' deviations, with its expanded uncertainty
     (see the module docstring). ``fn`` takes one array (..., n_i, 6) per sample."""
     value = fn([s.dev for s in samples])
-    base_rng, noise_rng, truth_rng = rng.spawn(3)
+    base_rng, noise_rng = rng.spawn(2)
     e = np.zeros((draws, 6))
     if base_cov is not None:  # one error of the relation per draw, shared by every sample
         w, v = np.linalg.eigh(np.asarray(base_cov, dtype=float))
         e = base_rng.standard_normal((draws, 6)) @ (v * np.sqrt(np.clip(w, 0.0, None))).T
-    truth, drawn = [], []
-    for s in samples:
-        t = _stand_ins(s.dev, s.cov, truth_rng, draws)
-        noise = _draw_noise(s.cov, noise_rng, draws)
-        truth.append(t)
-        drawn.append(t + noise + _base_shift(s.commanded[:3, 3] + s.dev[:, :3], e))
-    ref = fn(truth)
-    rep = fn(drawn)
+    shifts = [_draw_noise(s.cov, noise_rng, draws) + _base_shift(s.commanded[:3, 3] + s.dev[:, :3], e) for s in samples]
+    diffs = []  # per characteristic, the draws' errors at the estimated and at the least true scatter
+    for k_scatter in (0.0, NUISANCE_K):
+        truth = [_stand_ins(s.dev, s.cov, k_scatter) for s in samples]
+        ref = fn(truth)
+        rep = fn([t + d for t, d in zip(truth, shifts, strict=True)])
+        diffs.append({k: np.asarray(rep[k]) - np.asarray(ref[k]) for k in value})
     out = {}
     for k, v in value.items():
-        d = np.asarray(rep[k]) - np.asarray(ref[k])
-        fin = d[np.isfinite(d)]
-        if not math.isfinite(float(v)) or not fin.size:
+        fins = [d[k][np.isfinite(d[k])] for d in diffs]
+        if not math.isfinite(float(v)) or not all(f.size for f in fins):
             out[k] = Estimate(float(v), math.nan, math.nan)
             continue
-        out[k] = Estimate(float(v), float(np.quantile(np.abs(fin), COVERAGE)), float(fin.mean()))
+        u = max(float(np.quantile(np.abs(f), COVERAGE)) for f in fins)
+        out[k] = Estimate(float(v), u, float(fins[0].mean()))
     return out
 
 

@@ -162,6 +162,14 @@ def test_uncertainty_covers_the_truth_short():
         assert v >= 0.8, (k, v)  # 40 trials: a loose bound; the slow test checks 93-97 %
 
 
+def test_uncertainty_covers_rp_when_the_noise_dominates():
+    """Orientation noise about 5x the true scatter (as the arc fit's against realistic joints): the bias the noise
+    adds to RP_a,b,c is largest there and the estimated true scatter least sure; U must still cover. (With U
+    at the estimated scatter alone: 84 % of these 180.)"""
+    cov = _coverage(60, 400, sigma_rad=1e-4)
+    assert np.mean([cov["RP_a"], cov["RP_b"], cov["RP_c"]]) >= 0.92, cov
+
+
 @pytest.mark.slow
 def test_uncertainty_coverage():
     cov = _coverage(400, 1000)
