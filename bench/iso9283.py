@@ -106,11 +106,17 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
             true_poses = {}
 
             in_frame = {}  # the true poses in the measurement's own base frame (the calibrated base)
+            noise = {}  # the tracker's own error of the attained pose's point (measured - true), that frame
             inv = np.linalg.inv(frame.base_in_sensor)
 
-            def record(v, true_poses=true_poses, in_frame=in_frame, inv=inv):
+            def record(v, true_poses=true_poses, in_frame=in_frame, noise=noise, inv=inv):
                 true_poses[v.id] = cell.robot.target_pose()
                 in_frame[v.id] = inv @ cell.true_pose_now()
+                t = cell.tracker.truth[-1]  # the measurement just taken: the pose's point
+                noise[v.id] = (
+                    inv[:3, :3] @ (t.measured_mm - t.xyz_mm),
+                    cell.tracker.sigma_at_mm(np.linalg.norm(t.xyz_mm)),
+                )
 
             moves0, n_meas0 = cell.robot.sim_time_s, cell.tracker.measure_count
             t1 = time.perf_counter()
@@ -129,10 +135,12 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
             budget = (cell.robot.sim_time_s - moves0) + req.settle_s * measures + cell.tracker.latency_s * measures
             rows = compare(res.report, truth_of(plan, true_poses))
             rows_frame = compare(res.report, truth_of(plan, in_frame))
+            ap_noise = noise_part_of_ap(plan, res.report, in_frame, noise)
             key = f"{targets}/{mode}"
             out[key] = {
                 "rows": rows,
                 "rows_frame": rows_frame,
+                "ap_noise": ap_noise,
                 "robot_s": res.robot_time_s,
                 "budget_s": budget,
                 "wall_s": wall,
@@ -145,6 +153,23 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
                 out[key]["joint_aware"] = [
                     (abs(g - w), abs(g - w) <= u) for n, g, w, u in rows_j if n.split()[-1] in ("AP_a", "AP_b", "AP_c")
                 ]
+    return out
+
+
+def noise_part_of_ap(plan, report, in_frame, noise):
+    """Per pose (µm): |AP_p - truth| split into what the tracker's own noise makes of the barycentre (the AP_p of
+    the true positions plus the mean noise, less theirs) and the rest (the estimator's own); and the barycentre's
+    noise sigma per axis (sigma / sqrt(n))."""
+    out = {}
+    for name in ("P1", "P2", "P3", "P4", "P5"):
+        ids = [v.id for v in plan.visits if v.kind == "pose" and v.pose == name and v.id in noise]
+        cmd = plan.commanded[name][:3, 3]
+        bary = np.array([in_frame[i][:3, 3] for i in ids]).mean(axis=0) - cmd
+        e = np.array([noise[i][0] for i in ids]).mean(axis=0)
+        by_noise = 1000 * (np.linalg.norm(bary + e) - np.linalg.norm(bary))
+        err = report["poses"][name]["AP_p_um"]["value"] - 1000 * np.linalg.norm(bary)
+        sigma = 1000 * float(np.mean([noise[i][1] for i in ids])) / math.sqrt(len(ids))
+        out[name] = (err, by_noise, err - by_noise, sigma)
     return out
 
 
@@ -168,7 +193,7 @@ def baseline_orientation(plan, raw, frame, in_frame):
     return errs
 
 
-def goals(worst, hits, our_err, ratios, cost, after_ok) -> None:
+def goals(worst, hits, our_err, ratios, cost, after_ok, ap_noise=(), after_rows=()) -> None:
     """One ok / MISSED line per goal of issue 16."""
     m = "measured frame"
     ap_p = max(v for k, v in worst.items() if k.startswith(m) and k.endswith(" AP_p"))
@@ -181,6 +206,17 @@ def goals(worst, hits, our_err, ratios, cost, after_ok) -> None:
 
     print("goals:")
     line("worst |AP_p - truth|, the report's base frame", f"{ap_p:.2f} um", "<= 5 um", ap_p <= 5.0)
+    if ap_noise:
+        own = max(abs(r[2]) for r in ap_noise)
+        worst_row = max(ap_noise, key=lambda r: abs(r[0]))
+        # the barycentre's noise along AP is about N(0, sigma): the chance that no pose's exceeds 5 µm
+        p_all = float(np.prod([math.erf(5.0 / (r[3] * math.sqrt(2.0))) for r in ap_noise]))
+        print(
+            f"    of which the tracker's noise on the barycentre: worst pose {worst_row[1]:+.2f} um of "
+            f"{worst_row[0]:+.2f} um ({abs(worst_row[1]) / worst_row[3]:.1f} sigma of the mean, sigma "
+            f"{worst_row[3]:.2f} um); the estimator's own at most {own:.3f} um; chance that the noise alone keeps "
+            f"all {len(ap_noise)} poses within 5 um: {100 * p_all:.0f} %"
+        )
     line("worst |AP_p - truth|, the sim's own base frame", f"{ap_sim:.1f} um", "<= 5 um", ap_sim <= 5.0)
     if our_err:
         line("worst |AP_a,b,c - truth|, full-pose", f"{max(our_err):.5f} deg", "<= 0.003 deg", max(our_err) <= 0.003)
@@ -195,6 +231,12 @@ def goals(worst, hits, our_err, ratios, cost, after_ok) -> None:
         "all",
         all(after_ok),
     )
+    for seed, ap, mean, top in after_rows:
+        if ap > 2 * mean:  # what the calibrated model itself does there: its validation's own worst
+            print(
+                f"    seed {seed}: worst AP_p {ap:.1f} um = {ap / mean:.2f}x the validation mean {mean:.1f} um; "
+                f"the validation's own worst {top:.1f} um ({top / mean:.2f}x)"
+            )
 
 
 def main() -> None:
@@ -207,6 +249,8 @@ def main() -> None:
     base_err, our_err, joint_err = [], [], []
     after_ok: list[bool] = []
     ratios: list[float] = []
+    ap_noise: list[tuple[float, float, float, float]] = []
+    after_rows: list[tuple[int, float, float, float]] = []
     cost: list[float] = []
     keys = ("controller/position", "controller/full-pose", "calibrated/position")
     for seed in range(args.seeds):
@@ -232,6 +276,7 @@ def main() -> None:
                     worst[f"{frame}: {key} {comp}"] = max(worst.get(f"{frame}: {key} {comp}", 0.0), err)
                     if frame == "measured frame" and key == "controller/full-pose" and comp in ("AP_a", "AP_b", "AP_c"):
                         our_err.append(err)
+            ap_noise += list(d["ap_noise"].values())
             ap_p = [g for n, g, _, _ in d["rows"] if n.split()[-1] == "AP_p"]
             print(f"    AP_p reported {min(ap_p):.1f}..{max(ap_p):.1f} um")
         base_err += r["controller/full-pose"]["baseline"]
@@ -244,6 +289,7 @@ def main() -> None:
         aps = [g for n, g, _, _ in r["calibrated/position"]["rows"] if n.split()[-1] == "AP_p"]
         within = sum(a <= 2 * r["validation_mean_um"] for a in aps)
         after_ok.append(within == len(aps))
+        after_rows.append((seed, cal_ap, r["validation_mean_um"], r["validation_max_um"]))
         print(
             f"  after calibration: worst AP_p {cal_ap:.1f} um = {cal_ap / r['validation_mean_um']:.2f}x the validation "
             f"mean error ({r['validation_mean_um']:.1f} um; max {r['validation_max_um']:.1f} um); "
@@ -260,7 +306,7 @@ def main() -> None:
     print("coverage of U (k=2) by kind:")
     for k in sorted(hits):
         print(f"  {k}: {np.mean(hits[k]) * 100:.1f} % of {len(hits[k])}")
-    goals(worst, hits, our_err, ratios, cost, after_ok)
+    goals(worst, hits, our_err, ratios, cost, after_ok, ap_noise, after_rows)
     if our_err and base_err:
         je = [e for e, _ in joint_err]
         print(
