@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from metrology.errors import InputError
-from service.app.iso9283_run import run_test
+from service.app.iso9283_run import frame_of, run_test
 from service.sequencer.iso9283_plan import resolve
 from service.sequencer.iso9283_spec import Iso9283Request
 from sim.cell import make_sim_cell
@@ -91,3 +91,16 @@ def test_the_command_refuses_bad_input(tmp_path, capsys):
     assert "cycles" in capsys.readouterr().err
     assert main(["iso9283", "--sim", "--frame", "calibration", "-o", str(tmp_path)]) == 2  # no calibrated model
     assert "calibrated model" in capsys.readouterr().err
+
+
+def test_after_calibration_the_base_covariance_stays_out_of_u():
+    """Commanded in the calibrated model's own base frame, AP does not depend on that frame's error against the
+    arm's base: its covariance is not the run's (as delivered it is: the controller's frame is the arm's)."""
+    cell = make_sim_cell("ha06", seed=1)
+    model = cell.true_model
+    cov = np.diag([0.01**2] * 3 + [1e-5**2] * 3)
+    after = frame_of(Iso9283Request(targets="calibrated"), model, cov)
+    before = frame_of(Iso9283Request(targets="controller"), model, cov)
+    assert after.covariance is None and "covariance" in after.info
+    assert before.covariance is not None
+    np.testing.assert_allclose(after.base_in_sensor, before.base_in_sensor)

@@ -5,6 +5,7 @@ model from."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -43,11 +44,19 @@ def target_model(req: Iso9283Request, controller: RobotModel, calibrated: RobotM
 
 
 def frame_of(req: Iso9283Request, calibrated: RobotModel | None, base_cov: np.ndarray | None) -> Frame | None:
-    """The tracker-to-base relation: the calibration's (None for an alignment, made from the run itself)."""
+    """The tracker-to-base relation: the calibration's (None for an alignment, made from the run itself).
+
+    After calibration (``targets: calibrated``) the commanded poses are in the calibrated model's own base frame,
+    the one this relation is: AP is the attained pose against the model's in {S}, mapped by that same frame, and
+    the frame's error against the arm's mechanical base cancels; so its covariance does not enter U. As delivered,
+    the poses are in the controller's frame, which the calibrated base estimates: its covariance does."""
     if req.frame == "alignment":
         return None
     if calibrated is None:
         raise InputError("frame", "'calibration' needs a stored calibrated model (model_id); or use 'alignment'")
+    if req.targets == "calibrated":
+        f = calibration_frame(calibrated, None)
+        return dataclasses.replace(f, info={**f.info, "covariance": "none: the commanded poses are in this frame"})
     return calibration_frame(calibrated, base_cov)
 
 
