@@ -121,6 +121,30 @@ async def test_pause_while_planning_is_a_state_and_an_event_and_is_honoured(api)
         assert states[:3] == ["queued", "running", "pausing"] and states[-1] == "cancelled", states
 
 
+async def test_a_pause_between_the_claims_commit_and_its_return_is_honoured(api) -> None:
+    """The store says "running" as soon as the claim commits, before the runner's thread returns it:
+    a pause in that window waits for the claim and is taken (it was refused with "try again")."""
+    async with api(sim={"real_time_factor": 5.0}) as (app, client):
+        store = app.state.ctx.store
+        claim = store.claim_next
+
+        def slow_claim(cell: str):
+            job = claim(cell)
+            if job is not None:
+                time.sleep(0.5)  # committed, not yet returned to the runner
+            return job
+
+        store.claim_next = slow_claim
+        jid = (await client.post("/v1/jobs", json=small_job())).json()["id"]
+        await wait_for(client, jid, states=("running",))
+        r = await client.post(f"/v1/jobs/{jid}/pause")
+        assert r.status_code == 200 and r.json()["state"] == "pausing", r.text
+        await wait_for(client, jid, states=("paused",), timeout_s=120)
+        assert app.state.ctx.cell.robot.move_count == 0
+        assert (await client.post(f"/v1/jobs/{jid}/cancel")).status_code == 200
+        assert (await wait_for(client, jid))["state"] == "cancelled"
+
+
 async def test_pause_and_resume_while_moving_are_honoured(api) -> None:
     async with api(sim={"real_time_factor": 5.0}) as (app, client):
         jid = (await client.post("/v1/jobs", json=explicit_job())).json()["id"]

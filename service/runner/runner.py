@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,7 @@ class JobRunner:
         self._task: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
+        self._claiming = False
         self.interrupted_at_start: list[str] = []
 
     async def start(self) -> None:
@@ -96,7 +98,11 @@ class JobRunner:
 
     async def _run_loop(self) -> None:
         while not self._closing:
-            job = await asyncio.to_thread(self.store.claim_next, self.cell.name)
+            self._claiming = True  # a claim committed in the thread is not held here until it returns
+            try:
+                job = await asyncio.to_thread(self.store.claim_next, self.cell.name)
+            finally:
+                self._claiming = False  # and ``_run`` holds a claimed job from its first step
             if job is None:
                 self._wake.clear()
                 try:
@@ -288,8 +294,14 @@ class JobRunner:
         return self.engine_for(job_id) is not None or (self._pending is not None and self._pending[0] == job_id)
 
     async def control(self, job_id: str, action: str) -> tuple[bool, bool, str | None]:
-        """:meth:`request`, from any loop (the API's): it is done on the runner's."""
-        return await call_on(self._loop, lambda: self.request(job_id, action))
+        """:meth:`request`, from any loop (the API's): it is done on the runner's. A job that a claim
+        in flight may be taking is asked again once the claim has returned (seconds, at most)."""
+        deadline = time.monotonic() + CLAIM_WAIT_S
+        while True:
+            held, done, why = await call_on(self._loop, lambda: self.request(job_id, action))
+            if held or not self._claiming or time.monotonic() > deadline:
+                return held, done, why
+            await asyncio.sleep(0.005)
 
     def request(self, job_id: str, action: str) -> tuple[bool, bool, str | None]:
         """Pause, resume or cancel a job this runner holds; call on the runner's loop.
@@ -353,6 +365,7 @@ class JobRunner:
 
 
 ACTIVE = ("running", "pausing", "paused")
+CLAIM_WAIT_S = 5.0  # a control waits this long at most for a claim in flight to return
 
 
 class PlanningFailed(Exception):
