@@ -52,13 +52,15 @@ TERMINAL = ("succeeded", "failed", "cancelled", "interrupted")
 # -- servers and databases ------------------------------------------------------------------------
 
 
-def make_server(workdir: Path, database_url: str, rtf: float, probe: bool = True) -> Server:
-    """What the ``server`` fixture of conftest_db builds, outside pytest (not started)."""
+def make_server(workdir: Path, database_url: str, rtf: float, probe: bool = True, worker: str = "process") -> Server:
+    """What the ``server`` fixture of conftest_db builds, outside pytest (not started); ``worker``: where the
+    cell's devices and jobs run ("process": the default worker process, "thread": the API's process)."""
     workdir.mkdir(parents=True, exist_ok=True)
     conf = {
         "cell": "cell-1",
         "database_url": database_url,
         "data_dir": str(workdir / "data"),
+        "worker": worker,
         "sim": {"seed": 0, "real_time_factor": float(rtf)},
     }
     env = {k: v for k, v in os.environ.items() if not k.startswith("ARCPOSE_")}

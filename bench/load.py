@@ -27,7 +27,8 @@ claimer processes (each its own Store, as two service instances) race ``claim_ne
 cells until none is queued (the claimer of ``tests/test_store.py``). Figures: claims per
 process, double claims, lost jobs (goal: 0 and 0).
 
-    python bench/load.py [--seconds 60] [--rate 200] [--clients 20] [--sse 50] [--runs 1] [--no-pg] [--check]
+    python bench/load.py [--seconds 60] [--rate 200] [--clients 20] [--sse 50] [--runs 1]
+        [--worker process|thread] [--no-pg] [--check]
 
 Everything stops by itself: the server is killed at the end, the claimers exit when no job is
 queued.
@@ -222,8 +223,10 @@ async def _load(base: str, job_id: str, rate: float, clients: int, sse: int, sec
     return out
 
 
-def part_load(tmp: Path, seconds: float, rate: float, clients: int, sse: int, rtf: float) -> dict[str, Any]:
-    srv = make_server(tmp / "server", f"sqlite:///{tmp / 'load.sqlite'}", rtf, probe=False)
+def part_load(
+    tmp: Path, seconds: float, rate: float, clients: int, sse: int, rtf: float, worker: str = "process"
+) -> dict[str, Any]:
+    srv = make_server(tmp / "server", f"sqlite:///{tmp / 'load.sqlite'}", rtf, probe=False, worker=worker)
     srv.start()
     try:
         with srv.client() as c:
@@ -308,11 +311,11 @@ async def _load_through_identification(base: str, job_id: str, rate: float, clie
     return out
 
 
-def part_identify(tmp: Path, rate: float, clients: int) -> dict[str, Any]:
+def part_identify(tmp: Path, rate: float, clients: int, worker: str = "process") -> dict[str, Any]:
     """A job of ``IDENT_CONFIGS`` configurations (sim real-time factor ``IDENT_RTF``) measured to its
     last two, then ``rate`` GETs/s of it through its identification; the latency of the requests
     scheduled while it identified."""
-    srv = make_server(tmp / "identify", f"sqlite:///{tmp / 'identify.sqlite'}", IDENT_RTF, probe=False)
+    srv = make_server(tmp / "identify", f"sqlite:///{tmp / 'identify.sqlite'}", IDENT_RTF, probe=False, worker=worker)
     srv.start()
     try:
         with srv.client() as c:
@@ -513,6 +516,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--sse", type=int, default=50, help="SSE subscribers")
     ap.add_argument("--rtf", type=float, default=RTF, help="sim real-time factor")
+    ap.add_argument(
+        "--worker",
+        choices=("process", "thread"),
+        default="process",
+        help="where the server runs the cell's devices and jobs (default: its worker process)",
+    )
     ap.add_argument("--no-pg", action="store_true", help="leave out the two-instance PostgreSQL part")
     ap.add_argument("--no-identify", action="store_true", help="leave out the identification under load")
     ap.add_argument("--runs", type=int, default=1, help="loaded runs (each with its own unloaded baseline)")
@@ -522,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"runs": []}
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="arcpose-load-") as tmp:
-            f = part_load(Path(tmp), args.seconds, args.rate, args.clients, args.sse, args.rtf)
+            f = part_load(Path(tmp), args.seconds, args.rate, args.clients, args.sse, args.rtf, args.worker)
             b = part_baseline(Path(tmp), f.pop("job_doc"), args.seconds, args.rate, args.clients)
         results["runs"].append({"load": f, "baseline": b})
         print(f"run {run + 1} of {args.runs}:")
@@ -542,7 +551,7 @@ def main(argv: list[str] | None = None) -> int:
     ident_ok = True
     if not args.no_identify:
         with tempfile.TemporaryDirectory(prefix="arcpose-load-") as tmp:
-            g = results["identify"] = part_identify(Path(tmp), args.rate, args.clients)
+            g = results["identify"] = part_identify(Path(tmp), args.rate, args.clients, args.worker)
         base_p99 = results["runs"][-1]["baseline"]["p99_ms"]
         ratio = g["p99_ms"] / base_p99
         ident_ok = ratio <= API_GOAL and g["errors"] == 0 and g["state"] == "succeeded"
