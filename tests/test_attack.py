@@ -327,6 +327,7 @@ def test_large_bodies_are_read_two_at_a_time_while_small_requests_pass(live_serv
         try:
             for s in stalled:
                 s.sendall(head % size + b'{"robot": ')
+            t_stalled = time.monotonic()
             time.sleep(0.3)  # both are being read (and stall)
             t0 = time.monotonic()
             with httpx.Client(base_url=url, timeout=10) as c:
@@ -335,7 +336,10 @@ def test_large_bodies_are_read_two_at_a_time_while_small_requests_pass(live_serv
                 answer, took = _raw(url, head % len(body) + body, wait_s=10)
             assert small.status_code == 200 and small_s < 1.0, small_s
             assert answer.startswith(b"HTTP/1.1 422"), answer[:200]
-            assert took > 0.8, took  # it waited for a slot: the stalled bodies' 408 after 1.5 s
+            # it waited for a slot: the stalled bodies' 408, 1.5 s after their last byte (however long the
+            # health request took on a loaded machine)
+            waited = time.monotonic() - t_stalled
+            assert waited > 1.2, (waited, took)
             for s in stalled:
                 assert s.recv(4096).startswith(b"HTTP/1.1 408")
         finally:

@@ -100,7 +100,7 @@ port = {port}
 
 [sim]
 seed = 3
-real_time_factor = 40.0
+real_time_factor = 80.0
 
 [[tokens]]
 name = "ops"
