@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+import simdata
 from metrology.iso9283 import (
     CYCLE_ORDER,
     Cube,
@@ -25,7 +26,6 @@ from metrology.iso9283_stats import (
     pose_characteristics,
     vap_characteristics,
 )
-from tests import simdata
 
 CMD = np.eye(4)
 

@@ -8,12 +8,12 @@ import asyncio
 import numpy as np
 import pytest
 
+import simdata
 from metrology.errors import InputError
 from service.app.iso9283_run import frame_of, run_test
 from service.sequencer.iso9283_plan import resolve
 from service.sequencer.iso9283_spec import Iso9283Request
 from sim.cell import make_sim_cell
-from tests import simdata
 
 
 def test_a_cube_out_of_reach_is_refused_naming_the_pose():
