@@ -9,7 +9,7 @@ GETs back to back for ``--seconds`` s per route; the server's CPU time (user + s
 requests, just before). The ratio is against the bare baseline's
 ``GET /v1/jobs/{id}``.
 
-    python bench/api_cost.py [--seconds 3]
+    python bench/api_cost.py [--seconds 3] [--worker process|thread]
 
 Everything stops by itself: both servers are stopped at the end.
 """
@@ -58,12 +58,15 @@ def cost_ms(c: httpx.Client, pid: int, paths: list[str], seconds: float, idle: f
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="per route")
+    ap.add_argument(
+        "--worker", choices=("process", "thread"), default="process", help="where the cell's devices and jobs run"
+    )
     args = ap.parse_args(argv)
     print(conditions())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         (tmp / "svc").mkdir()
-        env = {"ARCPOSE_SIM__REAL_TIME_FACTOR": "20"}
+        env = {"ARCPOSE_SIM__REAL_TIME_FACTOR": "20", "ARCPOSE_WORKER": args.worker}
         with serve_in_subprocess(tmp / "svc", env) as url, httpx.Client(base_url=url, timeout=30) as c:
             pid = serve_in_subprocess.proc.pid
             jid = c.post("/v1/jobs", json=_body(_configs(200))).json()["id"]

@@ -112,8 +112,11 @@ class RemoteRunner:
                 first = await self._subscribe()
                 break
             except WorkerUnavailable:
-                gone = self._child_exited() if self.child_pid else not protocol.worker_alive(self.paths.lock)
-                if gone or time.monotonic() > deadline:
+                if self.child_pid and self._child_exited():
+                    raise WorkerUnavailable(
+                        f"the cell's worker (pid {self.child_pid}) ended before it answered: its error is in the log"
+                    ) from None
+                if (not self.child_pid and not protocol.worker_alive(self.paths.lock)) or time.monotonic() > deadline:
                     raise WorkerUnavailable(
                         f"no worker answers for cell {self.settings.cell!r} at {self.paths.socket}; "
                         '`arcpose serve` starts one (or set worker = "thread")'

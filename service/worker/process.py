@@ -51,12 +51,11 @@ class Bus:
 
     def _put(self, msg: dict[str, Any]) -> None:
         for q in list(self.queues):
-            try:
-                q.put_nowait(msg)
-            except asyncio.QueueFull:  # that API is not reading: end its stream, it reattaches
+            if q.qsize() >= QUEUE_MAX:  # that API is not reading: end its stream (it reattaches)
                 self.queues.discard(q)
-                q._queue.clear()  # type: ignore[attr-defined]
-                q.put_nowait(None)
+                q.put_nowait(None)  # the one place kept for the end
+            else:
+                q.put_nowait(msg)
 
 
 class BusTail(EventTail):
@@ -188,7 +187,7 @@ class Worker:
 
     async def _stream(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         """The subscription: a snapshot, then every message of the bus until either side ends."""
-        queue: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(QUEUE_MAX)
+        queue: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(QUEUE_MAX + 1)
         tails = self.runner.tail.positions()  # taken with the queue registered in the same step: no gap
         self.bus.queues.add(queue)
         self.attached += 1
