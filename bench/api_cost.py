@@ -17,7 +17,6 @@ Everything stops by itself: both servers are stopped at the end.
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -26,14 +25,8 @@ import _common  # noqa: F401  (sets sys.path: the package and tests/)
 import httpx
 from _common import conditions
 from conftest_api import serve_in_subprocess
-from load import bare_server
+from load import bare_server, cpu_s
 from test_durability import _body, _configs
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU time of process ``pid`` so far (s)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def background(pid: int, seconds: float) -> float:

@@ -40,6 +40,7 @@ import argparse
 import asyncio
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -65,6 +66,18 @@ API_GOAL = 3.0  # issue 14: GET /v1/jobs/{id} p99 within 3x the bare baseline's
 IDENT_CONFIGS = 112  # issue 14: a job of this size identifies while the API is loaded
 IDENT_RTF = 200.0  # its sim's real-time factor (to reach the identification soon)
 IDENT_LOAD_S = 30.0  # the longest the load runs through the job's end
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (s)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    """This process's user + system CPU time so far (s): the load generator's."""
+    t = os.times()
+    return t.user + t.system
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -240,7 +253,12 @@ def part_load(
             # loaded: a job long enough to outlast the load even if the load slows it threefold
             need = math.ceil(3 * (seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
             job = _start_job(c, min(2000, need))
+        pids = {"api": srv.pid} | ({"worker": srv.worker_pid()} if worker == "process" else {})
+        cpu0 = {k: cpu_s(v) for k, v in pids.items()} | {"load generator": _own_cpu_s()}
         out = asyncio.run(_load(srv.url, job, rate, clients, sse, seconds))
+        cpu1 = {k: cpu_s(v) for k, v in pids.items()} | {"load generator": _own_cpu_s()}
+        span = out["window"][1] - out["window"][0]
+        cpu = {k: (cpu1[k] - cpu0[k]) / span for k in cpu0}
         with srv.client() as c:
             state = c.get(f"/v1/jobs/{job}").json()["state"]
             _cancel(c, job)
@@ -275,6 +293,7 @@ def part_load(
             "loaded_in_sweep_s": loaded["in_sweep_median_s"],
             "timing_ratio": loaded["mean_s"] / unloaded["mean_s"],
             "points_loaded": loaded["n"],
+            "cpu": cpu,
         }
     finally:
         srv.stop()
@@ -591,6 +610,11 @@ def _report_run(f: dict[str, Any], b: dict[str, Any], args: argparse.Namespace) 
         f"{1000 * f['loaded_per_point_s']:.1f} ms loaded (x{f['timing_ratio']:.3f}; within a sweep "
         f"{1000 * f['unloaded_in_sweep_s']:.1f} -> {1000 * f['loaded_in_sweep_s']:.1f} ms), "
         f"{f['points_loaded']} points under load"
+    )
+    print(
+        "      CPU while loaded (cores): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in f["cpu"].items())
+        + f" of {os.cpu_count()}"
     )
     print(
         f"      GET /v1/jobs/{{id}}: {f['job_route_answered']} answered, p50 {f['job_route_p50_ms']:.1f} ms, "

@@ -21,6 +21,7 @@ from service.api import problems
 from service.api.body import shutdown_parser
 from service.api.deps import Context, Reader
 from service.api.middleware import BodyLimit, Head, Measure, TrustedHost
+from service.api.read_cache import ReadCache, WriteFence
 from service.api.routes import (
     audit,
     checks,
@@ -49,6 +50,7 @@ def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
     ``arcpose serve``, whose pid is ``worker_pid``; ``None``: a worker left running, attached to)."""
     check_safe(settings)
     metrics = Metrics()
+    reads = ReadCache()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -56,7 +58,7 @@ def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
         store = Store(settings.database_url)
         cell = _remote_cell if settings.worker == "process" else _cell_in_process
         try:
-            async with cell(app, settings, store, metrics, worker_pid):
+            async with cell(app, settings, store, metrics, worker_pid, reads):
                 yield
         finally:
             store.close()
@@ -133,6 +135,7 @@ def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
             allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
         )
+    app.add_middleware(WriteFence, cache=reads)
     app.add_middleware(Head)
     app.add_middleware(Measure, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes, timeout_s=settings.body_timeout_s, settings=settings)
@@ -142,14 +145,14 @@ def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
 
 @asynccontextmanager
 async def _cell_in_process(
-    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None
+    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None, reads: ReadCache
 ) -> AsyncIterator[None]:
     """The devices and the runner on a loop thread of this process."""
     cell_loop = LoopThread(f"cell-{settings.cell}")  # the devices and the jobs live there
     cell_loop.start()
     try:
         async with running_cell(settings, store, metrics, on_loop=cell_loop.run) as (cell, runner, publisher):
-            app.state.ctx = Context(settings, store, cell, runner, metrics, publisher)
+            app.state.ctx = Context(settings, store, cell, runner, metrics, publisher, reads)
             yield
     finally:
         cell_loop.stop()
@@ -157,7 +160,7 @@ async def _cell_in_process(
 
 @asynccontextmanager
 async def _remote_cell(
-    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None
+    app: FastAPI, settings: Settings, store: Store, metrics: Metrics, worker_pid: int | None, reads: ReadCache
 ) -> AsyncIterator[None]:
     """The devices and the runner in the cell's worker process; the app attaches to it."""
     from service.worker.client import RemotePublisher, RemoteRunner
@@ -165,7 +168,7 @@ async def _remote_cell(
     runner = RemoteRunner(settings, store, metrics, worker_pid)
     await runner.start()
     publisher = RemotePublisher(runner) if settings.mqtt is not None else None
-    app.state.ctx = Context(settings, store, runner.cell, runner, metrics, publisher)
+    app.state.ctx = Context(settings, store, runner.cell, runner, metrics, publisher, reads)
     try:
         yield
     finally:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer, SecurityScopes
 
+from service.api.read_cache import ReadCache
 from service.api.security import ANONYMOUS, authorize
 from service.app.jobs import CellRunner
 from service.runner.devices import Cell
@@ -24,6 +25,7 @@ class Context:
     runner: CellRunner | RemoteRunner
     metrics: Any
     publisher: Any = None  # service.mqtt.MqttPublisher when [mqtt] is configured
+    reads: ReadCache = field(default_factory=ReadCache)  # the running job's kept answers
 
 
 async def get_context(request: Request) -> Context:

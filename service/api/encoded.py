@@ -13,6 +13,11 @@ from fastapi.responses import Response
 from pydantic import BaseModel
 
 
+def encode(model: BaseModel) -> bytes:
+    """``model`` as JSON, by its field aliases (as FastAPI would write it)."""
+    return model.model_dump_json(by_alias=True).encode()
+
+
 def encoded(model: BaseModel) -> Response:
-    """``model`` as a 200 JSON response, by its field aliases (as FastAPI would write it)."""
-    return Response(model.model_dump_json(by_alias=True), media_type="application/json")
+    """``model`` as a 200 JSON response."""
+    return Response(encode(model), media_type="application/json")

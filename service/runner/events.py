@@ -130,6 +130,15 @@ class EventTail:
     def active(self, job_id: str) -> bool:
         return job_id in self._tails
 
+    def position(self, job_id: str) -> int | None:
+        """The id of the job's newest event here (its base if none yet); None if it has no tail."""
+        with self._lock:
+            tail = self._tails.get(job_id)
+            if tail is None:
+                return None
+            base, ids, _ = tail
+            return ids[-1] if ids else base
+
     def after(self, job_id: str, last: int) -> list[dict[str, Any]] | None:
         with self._lock:
             tail = self._tails.get(job_id)

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, Response
 
 from service.api.deps import Ctx, Reader
-from service.api.encoded import encoded
+from service.api.encoded import encode
 from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.routes.jobs import stored_job
 from service.api.schemas import (
@@ -24,7 +24,7 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
 
 
 @router.get("/jobs/{job_id}/points", response_model=PointPage, responses=responses(404))
-def points(
+async def points(
     job_id: str,
     ctx: Ctx,
     _: Reader,
@@ -32,19 +32,27 @@ def points(
     offset: int = Query(0, ge=0, le=MAX_OFFSET),
 ) -> Response:
     """Raw points as measured (every pass, including rejected ones), oldest first."""
-    items, total = ctx.store.points(job_id, limit, offset)
-    if not total:
-        stored_job(ctx, job_id, plan=False)  # a 404 for no such job (one query less for a job with points)
-    return encoded(PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset))
+
+    def build() -> bytes:
+        items, total = ctx.store.points(job_id, limit, offset)
+        if not total:
+            stored_job(ctx, job_id, plan=False)  # a 404 for no such job (one query less for a job with points)
+        return encode(PointPage(items=[PointOut(**p) for p in items], total=total, limit=limit, offset=offset))
+
+    return await ctx.reads.answer(ctx.runner.tail, job_id, f"points {job_id} {limit} {offset}", build)
 
 
 @router.get("/jobs/{job_id}/poses", response_model=PoseList, responses=responses(404))
-def poses(job_id: str, ctx: Ctx, _: Reader) -> Response:
+async def poses(job_id: str, ctx: Ctx, _: Reader) -> Response:
     """Fitted {E} poses with their quality figures."""
-    items = ctx.store.poses(job_id)
-    if not items:
-        stored_job(ctx, job_id, plan=False)  # a 404 for no such job
-    return encoded(PoseList(items=[PoseOut(**p) for p in items]))
+
+    def build() -> bytes:
+        items = ctx.store.poses(job_id)
+        if not items:
+            stored_job(ctx, job_id, plan=False)  # a 404 for no such job
+        return encode(PoseList(items=[PoseOut(**p) for p in items]))
+
+    return await ctx.reads.answer(ctx.runner.tail, job_id, f"poses {job_id}", build)
 
 
 @router.get("/jobs/{job_id}/result", response_model=ResultOut, responses=responses(404))

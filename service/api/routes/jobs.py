@@ -15,7 +15,7 @@ from metrology.errors import InputError
 from metrology.robot import check_joints, model_to_dict
 from service.api.body import JsonBody, request_body
 from service.api.deps import Ctx, Operator, Reader
-from service.api.encoded import encoded
+from service.api.encoded import encode, encoded
 from service.api.problems import MAX_OFFSET, Problem, responses
 from service.api.schemas import (
     JobOut,
@@ -225,10 +225,14 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=responses(404))
-def get_job(job_id: str, ctx: Ctx, _: Reader) -> Response:
+async def get_job(job_id: str, ctx: Ctx, _: Reader) -> Response:
     """State, progress (configuration and point out of their totals, ETA) and timestamps."""
-    job = stored_job(ctx, job_id, plan=False)
-    return encoded(job_out(stored_job(ctx, job_id) if _needs_plan(job) else job))
+
+    def build() -> bytes:
+        job = stored_job(ctx, job_id, plan=False)
+        return encode(job_out(stored_job(ctx, job_id) if _needs_plan(job) else job))
+
+    return await ctx.reads.answer(ctx.runner.tail, job_id, f"job {job_id}", build)
 
 
 async def _control(ctx: Ctx, job_id: str, who: str, action: str) -> JobOut:
