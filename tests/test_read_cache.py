@@ -9,9 +9,9 @@ import time
 
 import httpx
 import pytest
+from conftest_api import small_job, wait_engine, wait_for
 from fastapi import FastAPI
 
-from conftest_api import small_job, wait_engine, wait_for
 from service.api.read_cache import ReadCache, WriteFence
 from service.runner.events import EventTail
 
