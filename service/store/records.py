@@ -12,6 +12,9 @@ from service.store.models import Audit, Event, Job, Model, Point, Pose, Result
 from service.store.rows import check_text, iso, now
 
 POINTS, POSES, JOBS, EVENTS = Point.__table__, Pose.__table__, Job.__table__, Event.__table__
+_POINT_COLUMNS = [POINTS.c[k] for k in ("id", "set", "sweep", "point", "pass", "attempt", "joints_deg", "xyz_mm")] + [
+    POINTS.c.measured_at
+]
 
 
 class Records:
@@ -51,29 +54,25 @@ class Records:
             return int(conn.execute(EVENTS.insert(), row).inserted_primary_key[0])
 
     def points(self, job_id: str, limit: int = 1000, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
-        with self.session() as s:
-            total = s.scalar(select(func.count()).select_from(Point).where(Point.job_id == job_id))
-            rows = s.scalars(
-                select(Point).where(Point.job_id == job_id).order_by(Point.id).limit(limit).offset(offset)
+        # Core rows, not ORM instances: dashboards poll these pages (half the CPU per page).
+        with self.engine.connect() as conn:
+            total = conn.execute(select(func.count()).select_from(POINTS).where(POINTS.c.job_id == job_id)).scalar()
+            rows = conn.execute(
+                select(*_POINT_COLUMNS)
+                .where(POINTS.c.job_id == job_id)
+                .order_by(POINTS.c.id)
+                .limit(limit)
+                .offset(offset)
             ).all()
-            return [
-                {
-                    "id": p.id,
-                    "set": p.set,
-                    "sweep": p.sweep,
-                    "point": p.point,
-                    "pass": p.pass_,
-                    "attempt": p.attempt,
-                    "joints_deg": p.joints_deg,
-                    "xyz_mm": p.xyz_mm,
-                    "measured_at": iso(p.measured_at),
-                }
-                for p in rows
-            ], int(total or 0)
+            out = [dict(r._mapping) for r in rows]
+            for p in out:
+                p["measured_at"] = iso(p["measured_at"])
+            return out, int(total or 0)
 
     def poses(self, job_id: str) -> list[dict[str, Any]]:
-        with self.session() as s:
-            return [p.data for p in s.scalars(select(Pose).where(Pose.job_id == job_id).order_by(Pose.id))]
+        with self.engine.connect() as conn:
+            q = select(POSES.c.data).where(POSES.c.job_id == job_id).order_by(POSES.c.id)
+            return list(conn.execute(q).scalars())
 
     def completed_sweeps(self, job_id: str) -> list[dict[str, Any]]:
         """Sweeps with a fitted pose, each with the points of the pass that gave it."""

@@ -8,6 +8,8 @@ import time
 from datetime import UTC, datetime
 from typing import Any
 
+from sqlalchemy import Row
+
 from metrology.errors import InputError
 from service.store.models import Job
 
@@ -50,8 +52,9 @@ def iso(t: datetime | None) -> str | None:
     return t.isoformat()
 
 
-def job_dict(j: Job, plan: bool = True) -> dict[str, Any]:
-    """A job as a dict; ``plan=False`` leaves the plan (a deferred column) unread, as None."""
+def job_dict(j: Job | Row, plan: bool = True) -> dict[str, Any]:
+    """A job (an ORM instance or a row of its columns) as a dict; ``plan=False`` leaves the plan
+    (a deferred column) unread, as None."""
     return {
         "id": j.id,
         "cell": j.cell,

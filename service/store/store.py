@@ -18,15 +18,23 @@ from alembic.config import Config
 from sqlalchemy import DateTime, bindparam, create_engine, event, func, select, text, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, sessionmaker, undefer
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.store.models import ACTIVE_STATES, Event, Job
-from service.store.records import Records
+from service.store.records import JOBS, Records
 from service.store.rows import IdempotencyConflict, check_text, job_dict, now, scoped_key, sqlite_pragmas
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 MIGRATION_LOCK = 0x61726370_6F736501  # pg_advisory_xact_lock key of Store.migrate ("arcpose" + 1)
 TERMINAL_STATES = ("cancelled", "failed", "succeeded", "interrupted")
+
+
+_JOB_COLUMNS = [c for c in JOBS.c if c.name not in ("plan", "tasks")]  # the deferred ones
+
+
+def _job_select(plan: bool):
+    """SELECT of a job's columns for :func:`job_dict`, with the plan or not (never the tasks)."""
+    return select(*_JOB_COLUMNS, JOBS.c.plan) if plan else select(*_JOB_COLUMNS)
 
 
 class Store(Records):
@@ -127,8 +135,10 @@ class Store(Records):
 
     def get_job(self, job_id: str, plan: bool = True) -> dict[str, Any] | None:
         """The job, or None; ``plan=False``: without its plan (None), which can be large."""
-        with self.session() as s:
-            j = s.get(Job, job_id, options=[undefer(Job.plan)] if plan else None)
+        # Core, not the ORM: the API reads jobs on every poll, and the ORM's identity map and
+        # instance loading cost more than the query.
+        with self.engine.connect() as conn:
+            j = conn.execute(_job_select(plan).where(JOBS.c.id == job_id)).first()
             return job_dict(j, plan) if j else None
 
     def job_tasks(self, job_id: str) -> list[Any] | None:
@@ -140,14 +150,14 @@ class Store(Records):
         self, state: str | None = None, cell: str | None = None, limit: int = 50, offset: int = 0, plan: bool = True
     ) -> tuple[list[dict[str, Any]], int]:
         """A page of jobs, newest first, and the count of all that match (plans as in :meth:`get_job`)."""
-        with self.session() as s:
-            q = select(Job).options(undefer(Job.plan)) if plan else select(Job)
-            if state:
-                q = q.where(Job.state == state)
-            if cell:
-                q = q.where(Job.cell == cell)
-            total = s.scalar(select(func.count()).select_from(q.subquery()))
-            rows = s.scalars(q.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
+        count, q = select(func.count()).select_from(JOBS), _job_select(plan)
+        if state:
+            count, q = count.where(JOBS.c.state == state), q.where(JOBS.c.state == state)
+        if cell:
+            count, q = count.where(JOBS.c.cell == cell), q.where(JOBS.c.cell == cell)
+        with self.engine.connect() as conn:
+            total = conn.execute(count).scalar()
+            rows = conn.execute(q.order_by(JOBS.c.created_at.desc(), JOBS.c.id).limit(limit).offset(offset)).all()
             return [job_dict(j, plan) for j in rows], int(total or 0)
 
     def claim_next(self, cell: str) -> dict[str, Any] | None:
