@@ -17,6 +17,7 @@ import numpy as np
 
 from metrology.calibration import Calibration
 from metrology.sweep import Sweep
+from service.background import in_background
 from service.runner.devices import Cell
 from service.runner.events import EventTail, Notifier, StoreSink
 from service.runner.loop_thread import await_on, call_on, soon_on
@@ -166,7 +167,7 @@ class JobRunner:
 
     async def _run_claimed(self, job: dict[str, Any], requests: dict[str, bool]) -> None:
         job_id = job["id"]
-        resolving = asyncio.ensure_future(asyncio.to_thread(self._resolve, job))
+        resolving = asyncio.ensure_future(in_background(self._resolve, job))
         while not resolving.done() and not requests["cancel"]:
             await asyncio.wait({resolving}, timeout=0.05)
         if requests["cancel"]:  # cancelled while planning: the plan is abandoned (its thread ends by itself)
@@ -187,10 +188,10 @@ class JobRunner:
         sink = StoreSink(self.store, job_id, self.notifier, self.metrics, self.publisher, self.tail)
 
         async def save(cal: Calibration) -> None:
-            await asyncio.to_thread(self.save_result, job_id, cal)
+            await in_background(self.save_result, job_id, cal)
 
         async def save_check(sweeps: dict[str, list[Sweep]]) -> None:
-            await asyncio.to_thread(self.save_check, job_id, resolved.plan, sweeps)
+            await in_background(self.save_check, job_id, resolved.plan, sweeps)
 
         check = resolved.plan.kind == "check"
 
@@ -234,7 +235,7 @@ class JobRunner:
         sink = StoreSink(self.store, job_id, self.notifier, self.metrics, self.publisher, self.tail)
 
         async def save(report: dict[str, Any]) -> None:
-            await asyncio.to_thread(self.save_iso, job_id, iso, report)
+            await in_background(self.save_iso, job_id, iso, report)
 
         sim = getattr(self.cell, "sim", None)
         engine = IsoEngine(

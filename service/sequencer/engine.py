@@ -36,6 +36,7 @@ from drivers.interfaces import (
 from metrology.calibration import MIN_CALIBRATION_SWEEPS, Calibration, calibrate
 from metrology.errors import InputError
 from metrology.sweep import Sweep
+from service.background import in_background
 from service.sequencer.measuring import SweepMeasuring
 from service.sequencer.plan import ResolvedPlan, SweepTask
 from service.sequencer.sinks import MemorySink, Sink
@@ -186,8 +187,9 @@ class Engine(SweepMeasuring):
             if self._cancel.is_set():
                 raise Cancelled
             if self.identify:
-                # In a worker thread: identification takes 0.1-1 s, and the loop serves the API.
-                calibration = await asyncio.to_thread(self._identify, sweeps)
+                # In a low-priority thread (service/background.py): identification takes 0.1-30 s,
+                # and the loop goes on serving the stop path and the API.
+                calibration = await in_background(self._identify, sweeps)
             if self._cancel.is_set():  # a cancel during identification: the result is discarded
                 raise Cancelled
             self.phase = "storing"

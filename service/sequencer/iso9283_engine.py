@@ -19,6 +19,7 @@ import numpy as np
 
 from drivers.interfaces import Robot, Tracker
 from metrology.robot import RobotModel
+from service.background import in_background
 from service.sequencer.engine import Engine
 from service.sequencer.iso9283_plan import IsoPlan, Visit
 from service.sequencer.plan import Plan, ResolvedPlan
@@ -121,7 +122,7 @@ class IsoEngine(Engine):
             if self._cancel.is_set():
                 raise Cancelled
             if self.analyse is not None:
-                report = await asyncio.to_thread(self.analyse, raw)
+                report = await in_background(self.analyse, raw)
                 report.setdefault("counters", {}).update(self.counters)
                 report["missed_visits"] = missed
                 needed = sum(self.times.values())
