@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import random
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -107,11 +108,21 @@ async def _events(client: httpx.AsyncClient, jid: str) -> list[tuple[str, dict]]
 
 async def test_pause_while_planning_is_a_state_and_an_event_and_is_honoured(api) -> None:
     async with api(sim={"real_time_factor": 5.0}) as (app, client):
-        body = small_job(configurations={"planned": {"count": 8, "pool": 3000}})
-        jid = (await client.post("/v1/jobs", json=body)).json()["id"]
+        runner = app.state.ctx.runner
+        resolve, planning, paused = runner._resolve, threading.Event(), threading.Event()
+
+        def slow_resolve(job):  # the real planning, held until the pause is sent
+            planning.set()
+            paused.wait(30)
+            return resolve(job)
+
+        runner._resolve = slow_resolve
+        jid = (await client.post("/v1/jobs", json=small_job())).json()["id"]
         await wait_for(client, jid, states=("running",))
-        assert app.state.ctx.runner.engine_for(jid) is None  # still planning
+        await asyncio.to_thread(planning.wait, 30)
+        assert runner.engine_for(jid) is None  # still planning
         r = await client.post(f"/v1/jobs/{jid}/pause")
+        paused.set()
         assert r.status_code == 200 and r.json()["state"] == "pausing", r.text
         await wait_for(client, jid, states=("paused",), timeout_s=120)
         assert app.state.ctx.cell.robot.move_count == 0  # paused before its first motion
@@ -224,11 +235,12 @@ async def test_hostile_values_are_4xx_problems(client, app) -> None:
     for big in (2**63, 2**64 + 5):
         problem(await client.get(f"/v1/jobs/{jid}/events", headers={"Last-Event-ID": str(big)}), 422)
         problem(await client.get(f"/v1/jobs/{jid}/events", params={"after": big}), 422)
+    await client.post(f"/v1/jobs/{jid}/cancel")
+    await wait_for(client, jid)  # over: the stream below ends at once instead of with the job
     r = await client.get(f"/v1/jobs/{jid}/events", params={"after": 2**63 - 1}, timeout=30)
     assert r.status_code == 200
     problem(await client.post("/v1/jobs", content=b"{", headers={"content-type": "application/json"}), 422)
     problem(await client.post("/v1/jobs", content=b"robot=ha06", headers={"content-type": "text/plain"}), 415)
-    await client.post(f"/v1/jobs/{jid}/cancel")
 
 
 async def test_unknown_fields_are_refused_naming_them(client, app) -> None:
