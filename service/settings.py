@@ -109,6 +109,10 @@ class Settings(BaseSettings):
     # The worker's nice value: the robot's moves and measurements come before HTTP traffic on a
     # busy machine. Below 0 needs CAP_SYS_NICE (root); refused, the worker keeps the API's and logs it.
     worker_nice: int = Field(-5, ge=-20, le=19)
+    # The PNG plots of a calibration job's report folder (errors before and after, joint errors,
+    # the accuracy map), the largest CPU cost of a job's end; off, the folder keeps every JSON
+    # document, and the dashboard draws its charts from the API as before.
+    report_plots: bool = True
 
     @classmethod
     def settings_customise_sources(

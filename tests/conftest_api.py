@@ -119,6 +119,7 @@ def api_settings(tmp_path: Path, clean_env) -> Callable[..., Settings]:
             "database_url": f"sqlite:///{tmp_path / f'arcpose-{k}.sqlite'}",
             "data_dir": tmp_path / f"data-{k}",
             "worker": "thread",  # the app embedded here: its devices on a thread (no fork)
+            "report_plots": False,  # PNGs only where a test asks for them: report_plots=True
         }
         return load_settings(None, **{**base, **overrides})
 
@@ -205,6 +206,7 @@ def serve_in_subprocess(tmp: Path, env: dict[str, str] | None = None, timeout_s:
         "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
         "ARCPOSE_DATABASE_URL": f"sqlite:///{tmp / 'arcpose.sqlite'}",
         "ARCPOSE_DATA_DIR": str(tmp / "data"),
+        "ARCPOSE_REPORT_PLOTS": "false",  # PNGs only where a test asks for them
         **(env or {}),
     }
     log = open(tmp / "serve.log", "w")  # noqa: SIM115 - closed below

@@ -334,7 +334,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         sim = {"seed": 0, **settings.pop("sim", {})}
         if real_time_factor is not None:
             sim["real_time_factor"] = float(real_time_factor)
-        conf = {"cell": "cell-1", "database_url": db, "data_dir": str(work / "data"), **settings, "sim": sim}
+        conf = {"cell": "cell-1", "database_url": db, "data_dir": str(work / "data"), "report_plots": False}
+        conf |= {**settings, "sim": sim}  # report_plots=True where a test asks for the PNGs
         base_env = {k: v for k, v in os.environ.items() if not k.startswith("ARCPOSE_")}
         base_env["PYTHONPATH"] = os.pathsep.join([str(REPO), base_env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         base_env["PYTHONUNBUFFERED"] = "1"

@@ -1029,3 +1029,14 @@ async def test_the_cell_loop_thread_ends_with_the_app(api):
         robot = ctx.cell.robot
     assert cell_threads() == before
     assert robot.state.value == "disconnected"
+
+
+async def test_report_plots_off_keeps_every_document_and_writes_no_png(api):
+    """``report_plots = false``: a calibration job's folder has its documents and no PNG (the
+    shared finished job above, with the default, has both)."""
+    async with api(report_plots=False) as (_, client):
+        jid = (await client.post("/v1/jobs", json=small_job(model="geometric"))).json()["id"]
+        assert (await wait_for(client, jid))["state"] == "succeeded"
+        files = (await client.get(f"/v1/jobs/{jid}/report")).json()["files"]
+        assert {"report.json", "model_calibrated.json", "accuracy_map.json", "provenance.json"} <= set(files)
+        assert not [f for f in files if f.endswith(".png")], files

@@ -44,7 +44,15 @@ async def running_cell(
             publisher = MqttPublisher(settings.mqtt, settings.cell, __version__)
             await publisher.start()
         runner = CellRunner(
-            store, cell, settings.data_dir, settings.device_timeout_s, metrics, publisher, tail=tail, notifier=notifier
+            store,
+            cell,
+            settings.data_dir,
+            settings.device_timeout_s,
+            metrics,
+            publisher,
+            tail=tail,
+            notifier=notifier,
+            plots=settings.report_plots,
         )
         await on_loop(runner.start())
         if publisher is not None:

@@ -22,7 +22,12 @@ from service.sequencer.plan import Plan
 
 
 class CellRunner(JobRunner):
-    """The cell's job runner, with the use cases that turn a job's measurements into results."""
+    """The cell's job runner, with the use cases that turn a job's measurements into results.
+    ``plots``: write the report folder's PNG plots (the ``report_plots`` setting)."""
+
+    def __init__(self, *args: Any, plots: bool = True, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.plots = plots
 
     def plan_check(self, plan: Plan) -> Plan:
         model = self._check_model(plan)
@@ -61,10 +66,11 @@ class CellRunner(JobRunner):
             formats.write_json(
                 folder / "poses_validation.json", formats.poses_to_dict(cal.validation_fits, cal.sigma_mm)
             )
-        error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, folder / "plots")
-        if "joint_errors" in report:
-            joint_error_plot(report["joint_errors"], folder / "plots" / "joint_errors.png")
-        reports.write_accuracy_map(cal, folder)
+        if self.plots:
+            error_plots(cal.before, cal.after, cal.fits, cal.validation_fits, folder / "plots")
+            if "joint_errors" in report:
+                joint_error_plot(report["joint_errors"], folder / "plots" / "joint_errors.png")
+        reports.write_accuracy_map(cal, folder, png=self.plots)
         formats.write_json(
             folder / "provenance.json", provenance.provenance_from_store(self.store, job_id, model, self.cell)
         )

@@ -154,12 +154,15 @@ def accuracy_map_png(doc: dict[str, Any], path: str | Path) -> None:
     plt.close(fig)
 
 
-def write_accuracy_map(cal: Calibration, folder: str | Path, count: int = 500, seed: int = 0) -> dict[str, Any]:
-    """``accuracy_map.json`` and ``plots/accuracy_map.png`` in a report folder; returns the document."""
+def write_accuracy_map(
+    cal: Calibration, folder: str | Path, count: int = 500, seed: int = 0, png: bool = True
+) -> dict[str, Any]:
+    """``accuracy_map.json`` and (``png``) ``plots/accuracy_map.png`` in a report folder; returns the document."""
     cov = ParameterCovariance.from_identification(cal.identification)
     doc = accuracy_map(cal.after, cov, count=count, seed=seed)
     formats.write_json(Path(folder) / "accuracy_map.json", doc)
-    accuracy_map_png(doc, Path(folder) / "plots" / "accuracy_map.png")
+    if png:
+        accuracy_map_png(doc, Path(folder) / "plots" / "accuracy_map.png")
     return doc
 
 
