@@ -570,22 +570,14 @@ async def _garble_a_reply(w) -> tuple[dict, list[dict], list[dict]]:
 
 
 @pytest.mark.anyio
-async def test_a_garbled_tracker_reply_stores_nothing(api):
+async def test_a_garbled_tracker_reply_stores_nothing_is_measured_again_and_the_job_goes_on(api):
     async with wired(api) as w:
         job, points, events, n = await _garble_a_reply(w)
     _no_duplicates(points)
     # the garbled reply was not stored: every measurement has one point (the good re-measure), and
     # the retry shows in the events as a typed tracker error
-    assert job["state"] == "succeeded", job
-    assert any("TrackerProtocolError" in str(e) for e in events), "no retry event for the garbled reply"
-
-
-@pytest.mark.anyio
-async def test_a_garbled_tracker_reply_is_measured_again_and_the_job_goes_on(api):
-    async with wired(api) as w:
-        job, points, events, n = await _garble_a_reply(w)
-    _no_duplicates(points)
     assert job["state"] == "succeeded", (job["state"], job.get("reason"), job.get("error"))
+    assert any("TrackerProtocolError" in str(e) for e in events), "no retry event for the garbled reply"
 
 
 async def _protective_stop(w) -> tuple[str, int]:
