@@ -125,3 +125,18 @@ async def test_a_running_job_reads_back_what_the_store_holds(api):
             assert (await client.get(f"/v1/jobs/{jid}/poses")).json()["items"] == store.poses(jid)
         await client.post(f"/v1/jobs/{jid}/cancel")
         await wait_for(client, jid)
+
+
+def test_many_distinct_pages_stay_within_the_memory_budget():
+    """A client asking for thousands of distinct pages (limit and offset are part of the key)
+    cannot make the cache hold more than MAX_BYTES or MAX_ENTRIES."""
+    cache, tail = ReadCache(), EventTail()
+    tail.begin("j", 0)
+    version = cache.version(tail, "j")
+    page = b"x" * (cache.MAX_BYTES // 100)
+    for k in range(2000):
+        cache.put(f"points j 5000 {k}", version, page, time.monotonic())
+        assert cache.kept_bytes <= cache.MAX_BYTES and len(cache._entries) <= cache.MAX_ENTRIES
+    assert cache.get("points j 5000 1999", version) == page  # the newest is kept
+    cache.put("huge", version, b"x" * cache.MAX_BYTES, time.monotonic())
+    assert cache.get("huge", version) is None

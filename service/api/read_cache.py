@@ -38,17 +38,25 @@ class ReadCache:
 
     MAX_AGE_S = 1.0  # s, the longest an answer is served again
     MAX_ENTRIES = 512
+    MAX_BYTES = 32 * 1024 * 1024  # all kept answers together (a page of 5,000 points is about 1 MB)
 
     def __init__(self) -> None:
         self._entries: dict[str, tuple[tuple[int, int], float, bytes]] = {}
+        self._bytes = 0
         self._fence = 0
         self._lock = threading.Lock()  # answers are built in the thread pool
+
+    @property
+    def kept_bytes(self) -> int:
+        """The size of every answer kept now (bytes)."""
+        return self._bytes
 
     def write_seen(self) -> None:
         """A request that may write began or ended: nothing kept before it is served again."""
         with self._lock:
             self._fence += 1
             self._entries.clear()
+            self._bytes = 0
 
     def version(self, tail: EventTail, job_id: str) -> tuple[int, int] | None:
         """What an answer about ``job_id`` read now is kept under; None when it is not to be kept
@@ -63,12 +71,18 @@ class ReadCache:
         return entry[2]
 
     def put(self, key: str, version: tuple[int, int], body: bytes, read_at: float) -> None:
+        if len(body) > self.MAX_BYTES // 4:
+            return  # a huge answer is not worth a quarter of the budget
         with self._lock:
             if version[0] != self._fence:
                 return  # a write came in while this was read
-            if len(self._entries) >= self.MAX_ENTRIES:
-                self._entries.clear()
+            old = self._entries.pop(key, None)
+            self._bytes -= len(old[2]) if old else 0
+            if len(self._entries) >= self.MAX_ENTRIES or self._bytes + len(body) > self.MAX_BYTES:
+                self._entries.clear()  # many distinct pages asked for: start afresh
+                self._bytes = 0
             self._entries[key] = (version, read_at, body)
+            self._bytes += len(body)
 
     async def answer(self, tail: EventTail, job_id: str, key: str, build: Callable[[], bytes]) -> Response:
         """The JSON answer for ``key``: kept, or built by ``build`` in the thread pool (its
