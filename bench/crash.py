@@ -196,11 +196,18 @@ def compare(a: dict[str, tuple[float, float]], b: dict[str, tuple[float, float]]
 # -- one run ---------------------------------------------------------------------------------------
 
 
+def _job(configs: list[list[float]]) -> dict[str, Any]:
+    """The job of both runs, with its kinematic model fixed: the automatic choice may pick other
+    joint-error orders on the resumed run's points (which hold extra passes of the interrupted
+    sweeps), and then the parameter sets compared below differ although no point was lost."""
+    return {**_body(configs), "model": "geometric"}
+
+
 def reference_run(workdir: Path, database_url: str, configs: list[list[float]], rtf: float) -> dict:
     srv = make_server(workdir, database_url, rtf, probe=False).start()
     try:
         with srv.client() as c:
-            r = c.post("/v1/jobs", json=_body(configs))
+            r = c.post("/v1/jobs", json=_job(configs))
             r.raise_for_status()
             job_id = r.json()["id"]
             t0 = time.monotonic()
@@ -231,7 +238,7 @@ def crash_run(
     all_acked: set[tuple] = set()
     try:
         with srv.client() as c:
-            r = c.post("/v1/jobs", json=_body(configs))
+            r = c.post("/v1/jobs", json=_job(configs))
             r.raise_for_status()
             job_id = r.json()["id"]
         last_event = 0
