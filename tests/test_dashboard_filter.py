@@ -7,7 +7,7 @@ from __future__ import annotations
 import httpx
 import numpy as np
 import pytest
-from test_dashboard import OPERATE, _page, _shot, browser, server  # noqa: F401 - fixtures
+from test_dashboard import OPERATE, _api, _page, _shot, browser, server  # noqa: F401 - fixtures
 from test_filter import URSCRIPT
 
 import simdata
@@ -25,6 +25,14 @@ def ur_model(server):  # noqa: F811 - the fixture imported above
     return r.json()["model_id"]
 
 
+@pytest.fixture(scope="module")
+def filter_page(browser, server):  # noqa: F811
+    """One tab for the page's tests (a new tab costs seconds: the dashboard's scripts load anew)."""
+    page = _page(browser, server, OPERATE)
+    yield page
+    page.context.close()
+
+
 def _filter(page, server, model_id, program, name="cad.script"):  # noqa: F811
     page.goto(server + "/#/filter")
     page.wait_for_selector(f"#filter-model option[value='{model_id}']", state="attached")
@@ -34,8 +42,8 @@ def _filter(page, server, model_id, program, name="cad.script"):  # noqa: F811
     page.click("#filter-go")
 
 
-def test_filter_page(browser, server, ur_model):  # noqa: F811
-    page = _page(browser, server, OPERATE)
+def test_filter_page(filter_page, server, ur_model):  # noqa: F811
+    page = filter_page
     _filter(page, server, ur_model, URSCRIPT)
     page.wait_for_selector("#filter-output")
     assert "Targets taught on the robot are already right" in page.inner_text("#filter-warning")
@@ -61,7 +69,6 @@ def test_filter_page(browser, server, ur_model):  # noqa: F811
     page.wait_for_selector("#filter-out .problem.client")
     assert "must end in" in page.inner_text("#filter-out .problem.client")
     assert not page.js_errors, page.js_errors
-    page.context.close()
 
 
 KRL_SRC = """DEF cad( )
@@ -77,9 +84,9 @@ ENDDAT
 """
 
 
-def test_filter_page_krl_with_its_dat(browser, server, ur_model):  # noqa: F811
+def test_filter_page_krl_with_its_dat(filter_page, server, ur_model):  # noqa: F811
     """A KRL .src with its .dat chosen as a further file: the .dat comes back rewritten, offered for download."""
-    page = _page(browser, server, OPERATE)
+    page = filter_page
     page.goto(server + "/#/filter")
     page.wait_for_selector(f"#filter-model option[value='{ur_model}']", state="attached")
     page.select_option("#filter-model", ur_model)
@@ -96,4 +103,47 @@ def test_filter_page_krl_with_its_dat(browser, server, ur_model):  # noqa: F811
     assert dat.startswith("DEFDAT cad") and "X -746.882," not in dat and "S 5,T 26}" in dat
     assert page.inner_text("#filter-output") == KRL_SRC
     assert not page.js_errors, page.js_errors
-    page.context.close()
+
+
+def test_filter_page_tracker_frame(filter_page, server, ur_model):  # noqa: F811
+    """A user frame measured with the tracker: typed on the page, sent as ``tracker_frames``, and its value in the
+    controller base (the answer's ``registered_frames``) shown; the targets filter as in the API's own answer."""
+    from scipy.spatial.transform import Rotation
+    from test_filter_registration import _in_s
+
+    from metrology.filtering import registered_frame
+    from metrology.robot import model_from_dict
+    from service.programs.base import frame_from
+
+    model = model_from_dict(_api(server, f"/v1/models/{ur_model}")["model"])
+    six = [500.0, -300.0, 250.0, 3.0, -2.0, 20.0]
+    frame_s = frame_from(six[:3], six[3:])
+    q = np.array([[0.3, -1.2, 1.4, -1.6, -1.4, 0.4], [0.1, -1.0, 1.2, -1.9, -1.6, 0.2]])
+    rows = "id,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
+    for k, t in enumerate(np.linalg.inv(frame_s) @ _in_s(model, q)):  # reachable targets in the measured frame
+        x, y, z, w = Rotation.from_matrix(t[:3, :3]).as_quat()
+        rows += f"P{k},{t[0, 3]:.6f},{t[1, 3]:.6f},{t[2, 3]:.6f},{w:.9f},{x:.9f},{y:.9f},{z:.9f}\n"
+    page = filter_page
+    _filter(page, server, ur_model, rows, name="cad.csv")  # a frame that is not six numbers: not sent
+    page.fill("#filter-tracker-frames", "500,-300,250,3,-2")
+    page.click("#filter-go")
+    page.wait_for_selector("#filter-out .problem.client")
+    assert "tracker frames, line 1" in page.inner_text("#filter-out .problem.client")
+    page.fill("#filter-tracker-frames", "# measured\n" + ",".join(str(v) for v in six))
+    page.fill("#filter-start", "0,-60,70,-100,-80,20")
+    page.click("#filter-go")
+    page.wait_for_selector("#filter-output")
+    cells = page.locator("#filter-registered tbody tr[data-frame=''] td.num").all_inner_texts()
+    reg = registered_frame(model, frame_s)
+    np.testing.assert_allclose([float(c) for c in cells[:3]], reg[:3, 3], atol=1e-4)
+    body = {"filename": "cad.csv", "program": rows, "start_joints_deg": [0, -60, 70, -100, -80, 20]}
+    r = httpx.post(
+        f"{server}/v1/models/{ur_model}/filter",
+        json={**body, "tracker_frames": {"": {"xyz_mm": six[:3], "rpy_deg": six[3:]}}},
+        headers={"Authorization": f"Bearer {OPERATE}"},
+        timeout=30,
+    )
+    assert r.status_code == 200 and r.json()["program"] is not None, r.text
+    assert page.inner_text("#filter-output") == r.json()["program"]
+    assert "2 of 2 targets filtered" in page.inner_text("#filter-summary")
+    assert not page.js_errors, page.js_errors

@@ -14,6 +14,40 @@ function download(text, filename) {
   a.remove();
 }
 
+/** The tracker frames field: one frame a line, NAME=x,y,z,roll,pitch,yaw (mm, deg, in the tracker's frame {S}),
+ * as `arcpose filter --tracker-frame`; a line without a name is the frame of a CSV or JSON target list. */
+function parseFrames(text, problems) {
+  const frames = {};
+  text.split("\n").forEach((raw, i) => {
+    const line = raw.trim();
+    if (!line || line.startsWith("#")) return;
+    const at = line.lastIndexOf("=");
+    const name = at < 0 ? "" : line.slice(0, at).trim();
+    const vals = (at < 0 ? line : line.slice(at + 1)).split(",").map((v) => (v.trim() === "" ? NaN : Number(v)));
+    if (vals.length !== 6 || vals.some((v) => !Number.isFinite(v))) {
+      problems.push(`tracker frames, line ${i + 1}: expected NAME=x,y,z,roll,pitch,yaw (six numbers, mm and deg), got "${line}"`);
+    } else if (name in frames) {
+      problems.push(`tracker frames, line ${i + 1}: frame "${name}" is given twice`);
+    } else {
+      frames[name] = { xyz_mm: vals.slice(0, 3), rpy_deg: vals.slice(3) };
+    }
+  });
+  return frames;
+}
+
+function registeredView(registered) {
+  const names = Object.keys(registered || {});
+  if (!names.length) return null;
+  return h("div#filter-registered",
+    h("h3", "Tracker frames in the controller base"),
+    h("p.hint", "Each frame measured in {S}, brought into the controller base through the calibrated model. ",
+      "The controller's definition of the frame (pose_trans frame, wobjdata, BASE_DATA) must hold these values."),
+    table(["frame", "=x mm", "=y mm", "=z mm", "=roll deg", "=pitch deg", "=yaw deg"],
+      names.map((n) => h("tr", { dataset: { frame: n } }, h("td.mono", n || "(the list's frame)"),
+        [...registered[n].xyz_mm, ...registered[n].rpy_deg].map((v) => h("td.num", v.toFixed(4))))),
+      "filter-registered-table"));
+}
+
 function resultView(body, filename, companions) {
   const rep = body.report;
   const s = rep.summary;
@@ -31,7 +65,8 @@ function resultView(body, filename, companions) {
       `${s.refused} refused, ${s.computed} computed at run time; mean correction ${sig(s.correction_mm_mean, 4)} mm, `,
       `max ${sig(s.correction_mm_max, 4)} mm (${s.mode} mode).`),
     table(["=line", "instruction", "target", "status", "=correction mm", "=correction deg", "=iterations", "branch", "=singularity deg", "reason"],
-      rows, "filter-table"));
+      rows, "filter-table"),
+    registeredView(body.registered_frames));
   if (rep.computed.length) {
     out.append(h("h3", "Computed at run time (not filtered)"),
       h("ul#filter-computed", rep.computed.map((c) => h("li", h("code", `${filename}:${c.line}`), " ", h("code", c.text), ` (${c.reason})`))));
@@ -74,6 +109,8 @@ export async function render(root) {
   const toSel = h("select#filter-to", h("option", { value: "cartesian" }, "poses (every instruction keeps its kind)"), h("option", { value: "joints" }, "joints (movel becomes movej, MoveL MoveAbsJ, LIN a PTP to axis values)"));
   const jointsSel = h("select#filter-joint-targets", h("option", { value: "keep" }, "keep them"), h("option", { value: "nominal" }, "filter them (computed from the nominal model)"));
   const startIn = h("input#filter-start", { type: "text", size: 40, placeholder: "joints before the program (UR: picks the branch), deg, comma-separated" });
+  const framesIn = h("textarea#filter-tracker-frames", { rows: 3, cols: 60, spellcheck: "false",
+    placeholder: "fixture=1200.5,-340.2,410.0,0.1,-0.2,90\n(one a line; no name: a CSV or JSON list's frame)" });
   const skipComputed = h("input#filter-skip-computed", { type: "checkbox" });
   const skipUnreachable = h("input#filter-skip-unreachable", { type: "checkbox" });
   const go = h("button.btn.primary#filter-go", { type: "submit" }, "Filter");
@@ -102,6 +139,7 @@ export async function render(root) {
       start = startIn.value.split(",").map((v) => Number(v.trim()));
       if (start.some((v) => !Number.isFinite(v))) problems.push("start joints must be numbers (deg), comma-separated");
     }
+    const trackerFrames = parseFrames(framesIn.value, problems);
     if (problems.length) {
       clear(out, h("div.problem.client", { role: "alert" }, h("strong.problem-title", "Not sent"), h("ul.problem-errors", problems.map((p) => h("li", p)))));
       return;
@@ -115,6 +153,7 @@ export async function render(root) {
           filename, program: textIn.value, to: toSel.value, joint_targets: jointsSel.value,
           skip_computed: skipComputed.checked, skip_unreachable: skipUnreachable.checked,
           ...(start ? { start_joints_deg: start } : {}),
+          ...(Object.keys(trackerFrames).length ? { tracker_frames: trackerFrames } : {}),
           ...(Object.keys(companions).length ? { companions: { ...companions } } : {}),
         },
       });
@@ -143,6 +182,7 @@ export async function render(root) {
         h("label", "write ", toSel),
         h("label", "joint targets ", jointsSel),
         h("label", "start joints ", startIn),
+        h("label.block", "user frames measured with the tracker (x,y,z mm, roll,pitch,yaw deg in {S}; registered through the calibrated model) ", framesIn),
         h("label", skipComputed, " write the program with targets computed at run time left unfiltered"),
         h("label", skipUnreachable, " write the program with refused targets left as they were")),
       h("div.btn-row", go)),
