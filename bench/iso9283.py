@@ -27,7 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from metrology.arcfit import fit_arcs  # noqa: E402
 from service.app.iso9283 import _to_base, analyse, attained_poses  # noqa: E402
-from service.app.iso9283_run import base_covariance, calibrate_cell, frame_of, plan_test, run_test  # noqa: E402
+from service.app.iso9283_run import (  # noqa: E402
+    base_covariance,
+    calibrate_cell,
+    cube_configurations,
+    frame_of,
+    plan_test,
+    run_test,
+)
 from service.sequencer.iso9283_spec import Iso9283Request  # noqa: E402
 from sim.cell import make_sim_cell  # noqa: E402
 from tests import simdata  # noqa: E402
@@ -81,12 +88,14 @@ def compare(report, truth):
     return [r for r in rows if r[1] is not None]
 
 
-async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
+async def one_seed(seed: int, cycles: int, modes=("position", "full-pose"), samples: int = 1, at_cube: bool = False):
     cell = make_sim_cell("ha06", seed=seed, connected=True, perturb=IDENTIFIABLE)
     at = cell.tracker_position_mm()
     t0 = time.perf_counter()
+    # --calibrate-at-cube: the test cube's P1..P5 and corners (on the nominal model) measured for the calibration too
+    extra = cube_configurations(cell.nominal_model, at, seed=seed) if at_cube else None
     cal = await calibrate_cell(
-        cell.robot, cell.tracker, cell.nominal_model, at, count=30, seed=seed, sleep=cell.clock.spend
+        cell.robot, cell.tracker, cell.nominal_model, at, count=30, seed=seed, sleep=cell.clock.spend, extra_deg=extra
     )
     cal_s = time.perf_counter() - t0
     val_err_um = 1000 * cal.statistics["validation"]["after"]["position_mm"]["mean"]
@@ -100,7 +109,7 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
         for mode in modes:
             if targets == "calibrated" and mode == "full-pose":
                 continue
-            req = Iso9283Request(mode=mode, targets=targets, cycles=cycles, seed=seed)
+            req = Iso9283Request(mode=mode, targets=targets, cycles=cycles, seed=seed, samples=samples)
             plan = plan_test(req, cell.nominal_model, cal.after, at)
             frame = frame_of(req, cal.after, cov)
             true_poses = {}
@@ -112,10 +121,11 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
             def record(v, true_poses=true_poses, in_frame=in_frame, noise=noise, inv=inv):
                 true_poses[v.id] = cell.robot.target_pose()
                 in_frame[v.id] = inv @ cell.true_pose_now()
-                t = cell.tracker.truth[-1]  # the measurement just taken: the pose's point
+                last = list(cell.tracker.truth)[-samples:]  # the readings just taken and averaged: the pose's point
+                t = last[-1]
                 noise[v.id] = (
-                    inv[:3, :3] @ (t.measured_mm - t.xyz_mm),
-                    cell.tracker.sigma_at_mm(np.linalg.norm(t.xyz_mm)),
+                    inv[:3, :3] @ np.mean([r.measured_mm - r.xyz_mm for r in last], axis=0),
+                    cell.tracker.sigma_at_mm(np.linalg.norm(t.xyz_mm)) / math.sqrt(samples),
                 )
 
             moves0, n_meas0 = cell.robot.sim_time_s, cell.tracker.measure_count
@@ -132,7 +142,10 @@ async def one_seed(seed: int, cycles: int, modes=("position", "full-pose")):
             wall = time.perf_counter() - t1
             assert res.report is not None, res.error
             measures = cell.tracker.measure_count - n_meas0
-            budget = (cell.robot.sim_time_s - moves0) + req.settle_s * measures + cell.tracker.latency_s * measures
+            # settle once per point, the tracker's time per reading (samples readings a point)
+            budget = (
+                (cell.robot.sim_time_s - moves0) + req.settle_s * measures / samples + cell.tracker.latency_s * measures
+            )
             rows = compare(res.report, truth_of(plan, true_poses))
             rows_frame = compare(res.report, truth_of(plan, in_frame))
             ap_noise = noise_part_of_ap(plan, res.report, in_frame, noise)
@@ -243,7 +256,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--cycles", type=int, default=30)
+    ap.add_argument("--samples", type=int, default=1, help="tracker readings averaged per measured point")
+    ap.add_argument(
+        "--calibrate-at-cube", action="store_true", help="the test cube's 13 configurations in the calibration too"
+    )
     args = ap.parse_args()
+    print(
+        f"bench/iso9283.py: {args.seeds} seeds, {args.cycles} cycles, {args.samples} reading(s) per point, "
+        f"calibration {'30 planned + the cube' + chr(39) + 's 13' if args.calibrate_at_cube else '30 planned'}"
+    )
     hits: dict[str, list[bool]] = {}
     worst: dict[str, float] = {}
     base_err, our_err, joint_err = [], [], []
@@ -254,7 +275,7 @@ def main() -> None:
     cost: list[float] = []
     keys = ("controller/position", "controller/full-pose", "calibrated/position")
     for seed in range(args.seeds):
-        r = asyncio.run(one_seed(seed, args.cycles))
+        r = asyncio.run(one_seed(seed, args.cycles, samples=args.samples, at_cube=args.calibrate_at_cube))
         print(
             f"seed {seed}: calibration {r['calibration_s']:.1f} s wall, validation mean error "
             f"{r['validation_mean_um']:.1f} um; calibrated base vs the sim's: {r['base_err_um']:.1f} um, "

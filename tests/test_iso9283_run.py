@@ -104,3 +104,26 @@ def test_after_calibration_the_base_covariance_stays_out_of_u():
     assert after.covariance is None and "covariance" in after.info
     assert before.covariance is not None
     np.testing.assert_allclose(after.base_in_sensor, before.base_in_sensor)
+
+
+def test_samples_average_the_tracker_readings_of_each_point():
+    """``samples``: each measured point is the mean of that many readings (each its own measurement, the robot
+    still), and the analysis takes the model's noise over sqrt(samples) for it."""
+    from service.app.iso9283 import _sigma
+
+    cell = make_sim_cell("ha06", seed=2, connected=True)
+    req = Iso9283Request(frame="alignment", cycles=2, samples=4, vap={"enabled": False})
+    plan = resolve(req, cell.nominal_model, cell.tracker_position_mm())
+    n0 = cell.tracker.measure_count
+    engine, res = asyncio.run(
+        run_test(cell.robot, cell.tracker, plan, None, sleep=cell.clock.spend, clock=lambda: cell.clock.now_s)
+    )
+    assert res.state.value == "succeeded", res.error
+    points = sum(len(r.xyz_mm) for r in res.raw)
+    assert cell.tracker.measure_count - n0 == 4 * points
+    readings = np.array([t.measured_mm for t in list(cell.tracker.truth)[-4 * points :]]).reshape(points, 4, 3)
+    np.testing.assert_allclose(np.concatenate([r.xyz_mm for r in res.raw]), readings.mean(axis=1), atol=1e-9)
+    assert engine.times["measure_s"] >= 4 * points * cell.tracker.latency_s - 1e-9
+    xyz = np.array([[2000.0, 500.0, 300.0]])
+    np.testing.assert_allclose(_sigma(req, xyz), _sigma(Iso9283Request(), xyz) / 2)
+    assert res.report["noise"]["samples"] == 4

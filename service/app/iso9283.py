@@ -87,7 +87,10 @@ def alignment_frame(plan: IsoPlan, raw: list[RawVisit]) -> Frame:
 
 
 def _sigma(req, xyz: Array) -> Array:
-    return req.noise.sigma_mm + req.noise.sigma_mm_per_m * np.linalg.norm(xyz, axis=-1) / 1000.0
+    """The per-axis noise sigma of a measured point (mm): the tracker's model at its distance, over sqrt(samples)
+    for the mean of ``samples`` readings."""
+    one = req.noise.sigma_mm + req.noise.sigma_mm_per_m * np.linalg.norm(xyz, axis=-1) / 1000.0
+    return one / np.sqrt(req.samples)
 
 
 def attained_poses(plan: IsoPlan, raw: list[RawVisit]) -> tuple[list[RawVisit], Array, Array | None, Array, dict]:
@@ -242,7 +245,7 @@ def analyse(plan: IsoPlan, raw: list[RawVisit], frame: Frame | None) -> dict[str
             "settle_s": req.settle_s,
         },
         "frame": {"source": frame.source, **frame.info},
-        "noise": req.noise.model_dump(),
+        "noise": {**req.noise.model_dump(), "samples": req.samples},
         "poses": poses,
         "vap": vap,
         "distance": distance,

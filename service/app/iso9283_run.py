@@ -112,8 +112,11 @@ async def calibrate_cell(
     count: int = 30,
     seed: int = 0,
     sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+    extra_deg: np.ndarray | None = None,
 ) -> Calibration:
-    """A calibration of the cell (``count`` planned configurations, 8 for validation) by the sequencer."""
+    """A calibration of the cell (``count`` planned configurations, 8 for validation) by the sequencer.
+    ``extra_deg`` (m, n): configurations measured for the calibration besides the planned ones (the test cube's,
+    :func:`cube_configurations`), validated as any plan's."""
     from metrology.robot import model_to_dict
     from service.sequencer.engine import Engine, JobState
     from service.sequencer.plan import AutoPlan, Plan
@@ -123,7 +126,25 @@ async def calibrate_cell(
         robot=model_to_dict(model),
         auto=AutoPlan(count=count, validation_count=8, seed=seed, tracker_at_mm=tuple(tracker_at_mm)),
     )
-    result = await Engine(robot, tracker, resolve_plan(plan), sleep=sleep).run()
+    resolved = resolve_plan(plan)
+    if extra_deg is not None and len(extra_deg):
+        cal = [t.targets_deg[0].tolist() for t in resolved.tasks if t.set == "calibration"]
+        val = [t.targets_deg[0].tolist() for t in resolved.tasks if t.set == "validation"]
+        both = Plan(
+            robot=model_to_dict(model),
+            configurations_deg=cal + np.asarray(extra_deg, dtype=float).tolist(),
+            validation_deg=val,
+        )
+        resolved = resolve_plan(both)
+    result = await Engine(robot, tracker, resolved, sleep=sleep).run()
     if result.state != JobState.SUCCEEDED or result.calibration is None:
         raise RuntimeError(f"the calibration failed: {result.error}")
     return result.calibration
+
+
+def cube_configurations(model: RobotModel, tracker_at_mm, seed: int = 0, **request: Any) -> np.ndarray:
+    """The joints (13, n) deg of the test cube's P1..P5 and its eight corners on ``model`` (the request's cube,
+    ``auto`` by default, and its orientation), to calibrate where the test will measure."""
+    req = Iso9283Request(**{**request, "frame": "alignment", "cycles": 2, "seed": seed, "vap": {"enabled": False}})
+    plan = resolve(req, model, tracker_at_mm)
+    return np.array([v.target_deg for v in plan.visits if v.kind == "align"], dtype=float)

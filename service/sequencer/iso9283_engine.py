@@ -163,6 +163,16 @@ class IsoEngine(Engine):
         await self._gate(step)
         await self._timed("motion_s", self._move(step))
 
+    async def _measure_mean(self, step: Step) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+        """The point as the mean of the request's ``samples`` readings, each through the sequencer's measurement
+        (its robot-still check and retries), with the read-back joints' mean."""
+        got = [await self._measure(step) for _ in range(self.iso.request.samples)]
+        if len(got) == 1:
+            return got[0]
+        q = tuple(float(v) for v in np.mean([g[0] for g in got], axis=0))
+        p = tuple(float(v) for v in np.mean([g[1] for g in got], axis=0))
+        return q, p  # type: ignore[return-value]
+
     async def _visit(self, visit: Visit) -> RawVisit | None:
         if visit.approach_deg is not None:
             await self._step(Step("approach", visit.id, 0, visit.approach_deg))
@@ -179,7 +189,7 @@ class IsoEngine(Engine):
             await self._timed("settle_s", self._sleep(step.seconds))
             step = Step("measure", visit.id, k)
             await self._gate(step)
-            q, p = await self._timed("measure_s", self._measure(step))
+            q, p = await self._timed("measure_s", self._measure_mean(step))
             if k == 0 and self.on_attained is not None:
                 self.on_attained(visit)
             joints.append(q)

@@ -128,6 +128,14 @@ class Iso9283Request(BaseModel):
         100.0, ge=0.0, le=100.0, description="recorded: the standard tests at 100 %"
     )
     settle_s: float = Field(0.2, ge=0.0, le=60.0)
+    samples: int = Field(
+        1,
+        ge=1,
+        le=50,
+        description="tracker readings averaged per measured point, the robot still (a stationary measurement, as a "
+        "tracker's averaging mode takes one): each reading costs the tracker's own time, and the point's noise "
+        "sigma in the analysis is the model's over sqrt(samples), for readings whose noise is independent",
+    )
     measure_retries: int = Field(3, ge=0, le=20)
     noise: NoiseSpec = NoiseSpec()
     reference_joints_deg: list[StrictFloat | StrictInt] | None = Field(
