@@ -96,21 +96,25 @@ class FilterResult:
 
 
 def _follow_turns(model: RobotModel, q: Array) -> None:
-    """In place: each row's joints moved by whole turns nearest the row before (within the limits)."""
-    lim = model.limits
+    """In place: each row's joints moved by whole turns nearest the row before (within the limits). A loop over
+    Python floats (each row depends on the one before; numpy's per-element access costs more than the sums)."""
+    lo = (model.limits[:, 0] - 1e-9).tolist()
+    hi = (model.limits[:, 1] + 1e-9).tolist()
     two_pi = 2 * math.pi
+    finite = np.isfinite(q).all(axis=1).tolist()
+    rows = q.tolist()
     prev = None
-    for k in range(len(q)):
-        row = q[k]
-        if not np.isfinite(row).all():
+    for k, row in enumerate(rows):
+        if not finite[k]:
             continue
         if prev is not None:
-            for j in range(len(row)):
-                c = row[j] + round((prev[j] - row[j]) / two_pi) * two_pi
+            for j, x in enumerate(row):
+                c = x + round((prev[j] - x) / two_pi) * two_pi
                 for v in (c, c + two_pi, c - two_pi):
-                    if lim[j, 0] - 1e-9 <= v <= lim[j, 1] + 1e-9:
+                    if lo[j] <= v <= hi[j]:
                         row[j] = v
                         break
+            q[k] = row
         prev = row
 
 

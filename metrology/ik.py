@@ -178,7 +178,8 @@ def newton(
         dq *= np.minimum(1.0, max_step / np.maximum(np.abs(dq).max(axis=1, keepdims=True), 1e-300))
         cost = np.linalg.norm(rw, axis=1)
         todo = np.arange(len(idx))
-        q_new, t_new, j_new, r_new, f_new = q[idx].copy(), t[idx].copy(), jac[idx].copy(), r[idx].copy(), fr[idx].copy()
+        # fancy indexing copies: these are the rows' own arrays
+        q_new, t_new, j_new, r_new, f_new = q[idx], t[idx], jac[idx], r[idx], fr[idx]
         for _halving in range(HALVINGS + 1):
             qt = q[idx[todo]] + dq[todo]
             tt, jj, ff = chain.pose_and_jacobian(qt)

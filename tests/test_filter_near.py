@@ -91,3 +91,32 @@ def test_chain_walk_is_the_shared_forward_kinematics():
         dq[:, k] += eps
         num = (chain.pose_and_jacobian(dq)[0][:, :3, 3] - t[:, :3, 3]) / eps
         np.testing.assert_allclose(jac[:, :3, k], num, atol=1e-3)
+
+
+def test_follow_turns_is_the_nearest_turn_within_the_limits_row_by_row():
+    """Branch mode's whole turns (``_follow_turns``, a loop over Python floats) against the rule written with numpy
+    per element: each joint moved by whole turns nearest the previous finite row's, the first inside the limits of
+    that, +1 and -1 turn; rows with a NaN skipped and left alone. Identical to the last bit."""
+    import math
+
+    model = builtin_model("ha06")
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-9.0, 9.0, (300, 6))
+    q[rng.random(300) < 0.1, 2] = np.nan
+    want = q.copy()
+    prev = None
+    for row in want:
+        if not np.isfinite(row).all():
+            continue
+        if prev is not None:
+            for j in range(6):
+                c = row[j] + np.round((prev[j] - row[j]) / (2 * math.pi)) * 2 * math.pi
+                for v in (c, c + 2 * math.pi, c - 2 * math.pi):
+                    if model.limits[j, 0] - 1e-9 <= v <= model.limits[j, 1] + 1e-9:
+                        row[j] = v
+                        break
+        prev = row
+    got = q.copy()
+    filtering._follow_turns(model, got)
+    np.testing.assert_array_equal(got, want)
+    assert (got != q)[np.isfinite(q).all(axis=1)].any() and np.array_equal(np.isnan(got), np.isnan(q))
