@@ -48,11 +48,11 @@ import numpy as np
 from _common import Goals, median_time
 
 import simdata
-from metrology import chain, ik
+from metrology import ik
 from metrology.calibration import calibrate
 from metrology.filtering import controller_chain, filter_poses, frame_matrix, registered_frame
 from metrology.frames import log_so3
-from metrology.kinematics import actual_angles, forward
+from metrology.kinematics import forward
 from metrology.robot import ControllerFrames, builtin_model, model_from_dict, model_to_dict
 from metrology.sweep import Sweep
 
@@ -247,9 +247,6 @@ def run(
     # speed: the whole filter against the controller model's FK of the same targets
     q_nan = np.nan_to_num(res.filtered_q)
     t_fk, _ = median_time(lambda: forward(ctrl, q_nan), repeats)
-    # diagnostic: the elementary chain walk, the one forward() took before the fixed-transform walk (not a goal)
-    qa_nan = actual_angles(ctrl, q_nan)
-    t_walk, _ = median_time(lambda: chain._walk(ctrl.vector(), ctrl.n_joints, qa_nan, record=False), repeats)
     t_f, _ = median_time(
         lambda: filter_poses(cal, ctrl, flange_t, branch=branch, start=start if near else None, resets=resets),
         repeats,
@@ -290,7 +287,6 @@ def run(
         "its_max": int(res.iterations.max()),
         "branch_kept": float((res.kept & same).mean()),
         "t_fk": t_fk,
-        "t_walk": t_walk,
         "t_filter": t_f,
         "t_cal": t_cal,
         "model": result.model_kind,
@@ -372,11 +368,6 @@ def main(argv: list[str]) -> int:
             f"{r['n']} targets"
         )
         print("  " + goals.check(f"{name} filter time / FK time", ratio, "<= 50", ratio <= 50))
-        print(
-            f"  diagnostic: the elementary chain walk (forward's before its fixed-transform walk) "
-            f"{r['t_walk'] * 1e3:.2f} ms, {r['t_walk'] / r['t_fk']:.2f}x the FK; filter / that walk "
-            f"{r['t_filter'] / r['t_walk']:.1f} (no goal)"
-        )
         sys.stdout.flush()
     return goals.finish(argv)
 
