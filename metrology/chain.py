@@ -11,8 +11,6 @@ translation along w by ``[w; 0]``. Rows are position (mm) then rotation about th
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from metrology.frames import Array, rot_x, rot_y, rot_z, transform
@@ -29,9 +27,8 @@ def _step(frames: Array, rot: Array | None = None, axis: int = 0, dist: Array | 
 
 
 def _walk(p: Array, n: int, q: Array, record: bool, frames: list[Array] | None = None):
-    """Run the chain for joint vectors ``q`` (N, n), one elementary transform at a time; optionally record
-    (kind, axis, origin) of each (the identification Jacobian's columns), and the frame of every link and of
-    {E} into ``frames``. Poses alone take :func:`walk_fixed`, several times faster."""
+    """Run the chain for joint vectors ``q`` (N, n); optionally record (kind, axis, origin) of each
+    elementary transform, and the frame of every link and of {E} into ``frames``."""
     npts = q.shape[0]
     f = np.zeros((npts, 4, 4))
     f[:, 3, 3] = 1.0
@@ -79,62 +76,16 @@ def _walk(p: Array, n: int, q: Array, record: bool, frames: list[Array] | None =
     return f, steps
 
 
-def fixed_transforms(p: Array, n: int) -> tuple[Array, list[Array], Array]:
-    """The parts of the chain that do not move, from a parameter vector: the base ``Trans Rz Ry Rx`` (4x4),
-    each link's ``F_i = Rx(alpha) Tx(a) Ry(beta) Tz(d) Rz(theta)`` (link i = ``F_i Rz(q_i)``) and the tool
-    ``Rz(phi) Tx(a) Tz(d)`` (4x4, mm)."""
-    p = np.asarray(p, dtype=float)
-    base = transform(rot_z(p[5]) @ rot_y(p[4]) @ rot_x(p[3]), p[:3])
-    fixed = [link_fixed_transform(p[6 + 5 * i : 11 + 5 * i]) for i in range(n)]
-    phi, ta, td = (float(v) for v in p[6 + 5 * n :])
-    cp, sp = math.cos(phi), math.sin(phi)
-    tool = np.array([[cp, -sp, 0.0, cp * ta], [sp, cp, 0.0, sp * ta], [0.0, 0.0, 1.0, td], [0.0, 0.0, 0.0, 1.0]])
-    return base, fixed, tool
-
-
-def walk_fixed(base: Array, fixed: list[Array], q: Array, out: Array | None = None) -> Array:
-    """Rigid link frames 1..n (N, n, 4, 4) at joint angles ``q`` (N, n) rad, from the base (4x4) and the links'
-    fixed transforms (:func:`fixed_transforms`): one (3N, 4) x (4, 4) product and one turn about z per link, a
-    few array operations per link, where the elementary walk (:func:`_walk`) takes five batched 3x3 products and
-    copies. The same chain as :func:`_walk`, to rounding (1e-12 mm and rad). ``out``: an (N, >= n, 4, 4) array
-    to fill."""
-    n = len(fixed)
-    if out is None:
-        out = np.empty((len(q), n, 4, 4))
-    c, s = np.cos(q), np.sin(q)
-    out[:, :n, 3] = (0.0, 0.0, 0.0, 1.0)
-    a = np.broadcast_to(base[:3] @ fixed[0], (len(q), 3, 4))
-    for i in range(n):
-        if i:  # rows x, y, z of the previous frame times F_i, as one (3N, 4) x (4, 4) product
-            a = (np.ascontiguousarray(out[:, i - 1, :3]).reshape(-1, 4) @ fixed[i]).reshape(-1, 3, 4)
-        x, y = a[:, :, 0], a[:, :, 1]
-        ci, si = c[:, i, None], s[:, i, None]
-        out[:, i, :3, 0] = ci * x + si * y
-        out[:, i, :3, 1] = ci * y - si * x
-        out[:, i, :3, 2:] = a[:, :, 2:]
-    return out
-
-
 def link_frames(p: Array, n: int, q: Array) -> Array:
     """Frames of links 1..n and of {E}, (N, n + 1, 4, 4), from a parameter vector (rigid chain)."""
-    q = np.asarray(np.atleast_2d(q), dtype=float)
-    base, fixed, tool = fixed_transforms(p, n)
-    out = np.empty((len(q), n + 1, 4, 4))
-    walk_fixed(base, fixed, q, out)
-    out[:, n] = _times(out[:, n - 1], tool)
-    return out
+    frames: list[Array] = []
+    _walk(np.asarray(p, dtype=float), n, np.atleast_2d(q), record=False, frames=frames)
+    return np.stack(frames, axis=1)
 
 
 def forward_vector(p: Array, n: int, q: Array) -> Array:
     """Poses of {E} in {S}, (N, 4, 4), from a parameter vector (see :meth:`RobotModel.vector`) at actual angles."""
-    q = np.asarray(np.atleast_2d(q), dtype=float)
-    base, fixed, tool = fixed_transforms(p, n)
-    return _times(walk_fixed(base, fixed, q)[:, -1], tool)
-
-
-def _times(frames: Array, t: Array) -> Array:
-    """(N, 4, 4) frames times one 4x4 transform, as one (4N, 4) x (4, 4) product."""
-    return (np.ascontiguousarray(frames).reshape(-1, 4) @ t).reshape(-1, 4, 4)
+    return _walk(np.asarray(p, dtype=float), n, np.atleast_2d(q), record=False)[0]
 
 
 def pose_jacobian(p: Array, n: int, q: Array) -> tuple[Array, Array]:
@@ -152,20 +103,8 @@ def pose_jacobian(p: Array, n: int, q: Array) -> tuple[Array, Array]:
 
 
 def link_fixed_transform(link: Array) -> Array:
-    """F_i = Rx(alpha) Tx(a) Ry(beta) Tz(d) Rz(theta) of one row of :attr:`RobotModel.links` (4x4, mm), written
-    out (scalar products: a walk of the chain builds one per link)."""
+    """F_i = Rx(alpha) Tx(a) Ry(beta) Tz(d) Rz(theta) of one row of :attr:`RobotModel.links` (4x4, mm)."""
     alpha, a, beta, d, theta = (float(v) for v in link)
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    cb, sb = math.cos(beta), math.sin(beta)
-    ct, st = math.cos(theta), math.sin(theta)
-    # Rx(alpha) Ry(beta), its columns
-    r0 = (cb, sa * sb, -ca * sb)
-    r1 = (0.0, ca, sa)
-    r2 = (sb, -sa * cb, ca * cb)
-    return np.array(
-        [
-            [r0[k] * ct + r1[k] * st, r1[k] * ct - r0[k] * st, r2[k], (a if k == 0 else 0.0) + d * r2[k]]
-            for k in range(3)
-        ]
-        + [[0.0, 0.0, 0.0, 1.0]]
-    )
+    r_ab = rot_x(alpha) @ rot_y(beta)
+    p = rot_x(alpha) @ np.array([a, 0.0, 0.0]) + r_ab @ np.array([0.0, 0.0, d])
+    return transform(r_ab @ rot_z(theta), p)

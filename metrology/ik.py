@@ -34,7 +34,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from metrology import ik_analytic
-from metrology.chain import link_fixed_transform, walk_fixed
+from metrology.chain import link_fixed_transform
 from metrology.frames import Array, invert, log_so3, matrix_rpy, rpy_matrix, transform
 from metrology.kinematics import actual_angles, forward, link_frames
 from metrology.robot import RobotModel
@@ -86,10 +86,23 @@ class Chain:
         return transform(rpy_matrix(b[3:]), b[:3]), [link_fixed_transform(row) for row in self.model.links]
 
     def _link_frames(self, qa: Array) -> Array:
-        """Rigid link frames 1..n (N, n, 4, 4) at actual angles ``qa`` (N, n) rad (:func:`metrology.chain.walk_fixed`
-        with the fixed transforms cached: this is the inner loop of every Newton step)."""
+        """Rigid link frames 1..n (N, n, 4, 4) at actual angles ``qa`` (N, n) rad: the same chain as
+        :func:`metrology.chain.link_frames`, walked as one fixed 4x4 product and one turn about z per link
+        (a few array operations per link: this is the inner loop of every Newton step)."""
         base, fixed = self._fixed
-        return walk_fixed(base, fixed, qa)
+        out = np.empty((len(qa), self.n, 4, 4))
+        c, s = np.cos(qa), np.sin(qa)
+        out[:, :, 3] = (0.0, 0.0, 0.0, 1.0)
+        a = np.broadcast_to(base[:3] @ fixed[0], (len(qa), 3, 4))
+        for i in range(self.n):
+            if i:  # rows x, y, z of the previous frame times F_i, as one (3N, 4) x (4, 4) product
+                a = (np.ascontiguousarray(out[:, i - 1, :3]).reshape(-1, 4) @ fixed[i]).reshape(-1, 3, 4)
+            x, y = a[:, :, 0], a[:, :, 1]
+            ci, si = c[:, i, None], s[:, i, None]
+            out[:, i, :3, 0] = ci * x + si * y
+            out[:, i, :3, 1] = ci * y - si * x
+            out[:, i, :3, 2:] = a[:, :, 2:]
+        return out
 
     def pose_and_jacobian(self, q: Array) -> tuple[Array, Array, Array]:
         """Tip poses (N, 4, 4), the joint Jacobian (N, 6, n): position (mm/rad) then rotation rows, and the

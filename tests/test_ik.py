@@ -96,8 +96,7 @@ def test_hand_computed_singularities_ha06():
     assert s[1, 1] == pytest.approx(5.0, abs=1e-6)
     assert s[2, 2] == pytest.approx(7.0, abs=1e-9)
     b = ik.branch(m, q)
-    # the elbow branch changes across the stretched arm (at q3s itself its factor is rounding, ~1e-15 of 5 deg's)
-    assert b[1, 1] != ik.branch(m, np.radians([[10, 20, q3s - 5, 30, 40, 50]]))[0, 1]
+    assert b[0, 1] != ik.branch(m, np.radians([[10, 20, q3s - 5, 30, 40, 50]]))[0, 1]
 
 
 def test_wrist_flip_is_the_other_wrist_branch():

@@ -72,53 +72,6 @@ def test_forward_matches_independent_fk_at_random_parameters(seed, to_vector):
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_the_fixed_transform_walk_is_the_elementary_walk(seed, to_vector):
-    """forward_vector and link_frames walk one fixed 4x4 and one turn per link; the identification Jacobian's walk
-    (metrology.chain._walk, the old path of both) takes every elementary transform in turn. Same chain, to
-    rounding; and the links' fixed transforms as the product of their elementary rotations and translations."""
-    from metrology.chain import _walk, link_fixed_transform, link_frames
-    from metrology.frames import rot_x, rot_y, rot_z
-
-    rng = np.random.default_rng(seed)
-    p = to_vector(_random_sim_robot(rng, simdata.ha06()))
-    q = rng.uniform(-np.pi, np.pi, (40, 6))
-    frames: list[np.ndarray] = []
-    pose, _ = _walk(p, 6, q, record=False, frames=frames)
-    np.testing.assert_allclose(forward_vector(p, 6, q), pose, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(link_frames(p, 6, q), np.stack(frames, axis=1), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(link_frames(p, 6, q[0]), link_frames(p, 6, q[:1]), rtol=0, atol=0)
-    for row in rng.uniform(-4, 4, (20, 5)) * [1, 500, 1, 500, 1]:
-        alpha, a, beta, d, theta = row
-        tx, tz = np.eye(4), np.eye(4)
-        tx[0, 3], tz[2, 3] = a, d
-        r = [np.eye(4) for _ in range(3)]
-        r[0][:3, :3], r[1][:3, :3], r[2][:3, :3] = rot_x(alpha), rot_y(beta), rot_z(theta)
-        np.testing.assert_allclose(link_fixed_transform(row), r[0] @ tx @ r[1] @ tz @ r[2], rtol=0, atol=1e-12)
-
-
-def test_forward_is_faster_than_the_elementary_walk():
-    """The point of the fixed-transform walk: forward_vector at least 1.5x faster than the elementary walk (it
-    is 3-5x on 2 cores; min of 7 runs each, so load on the machine does not flip it)."""
-    import time
-
-    from metrology.chain import _walk
-
-    p = builtin_model("ur10e").vector()
-    q = np.random.default_rng(0).uniform(-3.0, 3.0, (2000, 6))
-
-    def best(f) -> float:
-        ts = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            f()
-            ts.append(time.perf_counter() - t0)
-        return min(ts)
-
-    fast, slow = best(lambda: forward_vector(p, 6, q)), best(lambda: _walk(p, 6, q, record=False))
-    assert fast * 1.5 < slow, (fast, slow)
-
-
 def test_forward_accepts_one_joint_vector():
     model = builtin_model("puma560")
     q = np.radians([10.0, -20.0, 30.0, 40.0, -50.0, 60.0])
