@@ -98,6 +98,59 @@ def feasible(model: RobotModel, configs: Array, spec: SweepSpec, view: View | No
     return ok
 
 
+def spread_cost(configs: Array, lo: Array, hi: Array) -> Array:
+    """How unevenly configurations (..., K, n) cover each joint's range [lo, hi] (n,): the sum over the
+    joints of the squared gaps between the sorted angles, the range's ends included, in units of the
+    range. (K + 1) gaps of 1/(K + 1) each, n / (K + 1) in all, is the least there is."""
+    x = (np.asarray(configs, dtype=float) - lo) / np.maximum(hi - lo, 1e-12)
+    x = np.sort(np.clip(x, 0.0, 1.0), axis=-2)
+    pad = np.ones(x.shape[:-2] + (1, x.shape[-1]))
+    gaps = np.diff(np.concatenate([0.0 * pad, x, pad], axis=-2), axis=-2)
+    return np.sum(gaps**2, axis=(-2, -1))
+
+
+def spread(pool: Array, count: int, rng: np.random.Generator, passes: int = 10) -> Array:
+    """Indices into ``pool`` (feasible configurations, rad) of ``count`` of them whose angles cover every
+    joint's range evenly (a Latin-hypercube-like design, :func:`spread_cost`), for models whose terms
+    are functions of each joint's own angle (transmission errors): a joint held still through a sweep
+    is seen at one angle per configuration, and evenly spread angles pin a periodic error of that joint
+    down best between them (no wide gaps where it is unconstrained). Random start, then exchange
+    passes: each chosen configuration in turn is swapped for the pool's best replacement while that
+    lowers the cost (exact: the cost of every candidate is computed, gap by gap)."""
+    pool = np.asarray(pool, dtype=float)
+    if count > len(pool):
+        raise ValueError(f"cannot select {count} configurations from a pool of {len(pool)}")
+    lo, hi = pool.min(axis=0), pool.max(axis=0)
+    x = (pool - lo) / np.maximum(hi - lo, 1e-12)  # (P, n) in units of each joint's range
+    n = x.shape[1]
+    chosen = rng.choice(len(pool), count, replace=False)
+    is_free = np.ones(len(pool), dtype=bool)
+    is_free[chosen] = False
+    cols = np.arange(n)
+    current = float(spread_cost(x[chosen], 0.0, 1.0))
+    for _ in range(passes):
+        improved = False
+        for pos in range(count):
+            rest = np.sort(x[np.delete(chosen, pos)], axis=0)
+            edges = np.concatenate([np.zeros((1, n)), rest, np.ones((1, n))])  # (count + 1, n)
+            gaps = np.diff(edges, axis=0)
+            base = float(np.sum(gaps**2))
+            free = np.nonzero(is_free)[0]
+            k = np.stack([np.searchsorted(edges[:, j], x[free, j], side="right") for j in cols], axis=1)
+            k = np.clip(k, 1, count)  # the gap (k - 1 .. k) each candidate's angle falls in
+            left, right = edges[k - 1, cols], edges[k, cols]
+            y = x[free]
+            cost = base + np.sum((y - left) ** 2 + (right - y) ** 2 - (right - left) ** 2, axis=1)
+            best = int(np.argmin(cost))
+            if cost[best] < current - 1e-12:
+                is_free[chosen[pos]], is_free[free[best]] = True, False
+                chosen[pos] = free[best]
+                current, improved = float(cost[best]), True
+        if not improved:
+            break
+    return chosen
+
+
 def candidates(
     model: RobotModel,
     count: int,

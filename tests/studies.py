@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 import simdata
+from metrology import planning
 from metrology.calibration import calibrate, compliance_terms, fit_sweeps, point_set
 from metrology.identify import identify
 from metrology.joint_errors import JointErrorTerms
@@ -103,6 +104,7 @@ def joint_error_case(
     realistic: bool = True,
     unidirectional: bool = True,
     oracle: bool = False,
+    design: str = "spread",
 ) -> dict:
     """One seeded HA-06 with realistic joints (tests/simdata.py: transmission error with gear-mesh terms at
     non-integer orders, backlash, noise), 56 + 56 sweeps of 6 x 20 deg, tracker 2-3 m away (5 um + 2.5 um/m).
@@ -111,14 +113,26 @@ def joint_error_case(
     reaches at each validation configuration's read-back angles when approached from the configured side
     (transmission error and backlash included; the non-repeatable noise of that one visit is not) -- and,
     for joint-error models, z-scores of the identified coefficients against the truth projected onto the
-    chosen harmonics. ``oracle``: also the fit given the truth's own orders (:func:`_oracle`)."""
+    chosen harmonics. ``oracle``: also the fit given the truth's own orders (:func:`_oracle`).
+
+    ``design``: how the calibration configurations are chosen. ``"random"``: uniform within +-80 deg on
+    every joint (simdata.configurations, as the validation ones always are); ``"spread"``: the planner's
+    :func:`metrology.planning.spread` picks them from 2,000 such random candidates so that each joint's
+    angles cover its range evenly. The truth, the noise and the validation set are the same draws
+    either way."""
     rng = np.random.default_rng(seed)
     truth = simdata.perturbed(simdata.ha06(), rng)
     jt = simdata.realistic_joints(rng, scale=1.0 if realistic else 0.0)
     rec_c: list = []
     rec_v: list = []
     kw = {"joints": jt, "unidirectional": unidirectional, "sigma_mm": 0.005, "sigma_mm_per_m": 0.0025}
-    cal_doc = simdata.sweeps_document(truth, simdata.configurations(rng, configs), rng, prefix="C", record=rec_c, **kw)
+    cal_cfg = simdata.configurations(rng, configs)  # drawn either way: the draws after it stay the same
+    if design == "spread":
+        pool = simdata.configurations(np.random.default_rng([seed, 7]), max(2000, configs))
+        cal_cfg = pool[planning.spread(np.radians(pool), configs, np.random.default_rng([seed, 8]))]
+    elif design != "random":
+        raise ValueError(f"unknown design {design!r}")
+    cal_doc = simdata.sweeps_document(truth, cal_cfg, rng, prefix="C", record=rec_c, **kw)
     val_doc = simdata.sweeps_document(
         truth, simdata.configurations(rng, validation), rng, prefix="V", record=rec_v, **kw
     )
