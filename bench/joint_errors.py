@@ -5,9 +5,12 @@ Truth from tests/simdata.py (independent of metrology/): transmission error per 
 eccentric terms, an integer gear-mesh order 3-12 and two intermediate-stage terms at NON-integer
 orders 1.2-4.8 and 5-25; peak 0.005-0.01 deg on joints 1-3, 0.02-0.04 deg on the wrist), backlash
 0.005-0.02 deg with hysteresis, 0.0005 deg non-repeatable, 0.0005 deg following error, 0.001 deg
-encoder noise; 56 + 56 configurations, sweeps of 6 x 20 deg with the unidirectional approach, the
-tracker 2-3 m away (5 um + 2.5 um/m). Validation error is against the pose the true robot reaches at
-each validation configuration's read-back angles when approached from the configured side.
+encoder noise; 56 + 56 configurations (the calibration ones chosen by the planner's
+metrology.planning.spread so that each joint's angles cover its range evenly, --design random for
+uniform random ones; the validation ones are always uniform random), sweeps of 6 x 20 deg with the
+unidirectional approach, the tracker 2-3 m away (5 um + 2.5 um/m). Validation error is against the
+pose the true robot reaches at each validation configuration's read-back angles when approached from
+the configured side.
 
 Baselines in the same run: the geometric-only calibration of the same points (the paper's real
 HA-06: 0.129 mm), and on ideal joints the geometric calibration (auto must not be worse there).
@@ -18,7 +21,7 @@ Beside them, an oracle that is not an estimator: the same identification given t
 orders (every term of the generator, the non-integer ones too), on the same points. It shows what
 56 sweeps allow when nothing about the error's form has to be learnt from them.
 
-    python bench/joint_errors.py [--seeds 20] [--ideal-seeds 5] [--no-oracle] [--check]
+    python bench/joint_errors.py [--seeds 20] [--ideal-seeds 5] [--design spread|random] [--no-oracle] [--check]
 """
 
 from __future__ import annotations
@@ -37,13 +40,16 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--ideal-seeds", type=int, default=5)
+    ap.add_argument("--design", choices=("spread", "random"), default="spread", help="calibration configurations")
     ap.add_argument("--no-oracle", action="store_true", help="skip the fit given the truth's own orders")
     ap.add_argument("--check", action="store_true")
     args = ap.parse_args(argv)
     rows, z, chosen, harm, oracle = [], [], Counter(), Counter(), []
     t_fit, t_geo, t_je, t_auto = [], [], [], []
     for s in range(200, 200 + args.seeds):
-        case = joint_error_case(s, models=("geometric", "joint-errors", "auto"), oracle=not args.no_oracle)
+        case = joint_error_case(
+            s, models=("geometric", "joint-errors", "auto"), oracle=not args.no_oracle, design=args.design
+        )
         g, j, a = case["geometric"], case["joint-errors"], case["auto"]
         rows.append((g, j, a))
         if "oracle" in case:
@@ -67,7 +73,7 @@ def main(argv: list[str]) -> int:
         )
     ideal = []
     for s in range(300, 300 + args.ideal_seeds):
-        case = joint_error_case(s, models=("geometric", "joint-errors", "auto"), realistic=False)
+        case = joint_error_case(s, models=("geometric", "joint-errors", "auto"), realistic=False, design=args.design)
         ideal.append((case["geometric"], case["joint-errors"], case["auto"]))
         print(
             f"ideal joints, seed {s}: geometric {case['geometric']['mean'] * 1000:5.2f} um, joint-errors "
@@ -80,7 +86,8 @@ def main(argv: list[str]) -> int:
     worst = float(np.max([r[1]["max"] for r in rows]))
     z = np.array(z)
     goals = Goals()
-    print(f"\n{args.seeds} seeds of realistic joints, validation error against the truth (means over seeds):")
+    print(f"\ncalibration configurations: {args.design}")
+    print(f"{args.seeds} seeds of realistic joints, validation error against the truth (means over seeds):")
     print(
         f"  geometric-only {mean['geo'] * 1000:.1f} um mean, max {mx['geo'] * 1000:.1f} um "
         f"(the paper's real HA-06: 129 um mean)"

@@ -117,7 +117,7 @@ def joint_error_case(
 
     ``design``: how the calibration configurations are chosen. ``"random"``: uniform within +-80 deg on
     every joint (simdata.configurations, as the validation ones always are); ``"spread"``: the planner's
-    :func:`metrology.planning.spread` picks them from 2,000 such random candidates so that each joint's
+    :func:`metrology.planning.spread` picks them from 8,000 such random candidates so that each joint's
     angles cover its range evenly. The truth, the noise and the validation set are the same draws
     either way."""
     rng = np.random.default_rng(seed)
@@ -128,7 +128,7 @@ def joint_error_case(
     kw = {"joints": jt, "unidirectional": unidirectional, "sigma_mm": 0.005, "sigma_mm_per_m": 0.0025}
     cal_cfg = simdata.configurations(rng, configs)  # drawn either way: the draws after it stay the same
     if design == "spread":
-        pool = simdata.configurations(np.random.default_rng([seed, 7]), max(2000, configs))
+        pool = simdata.configurations(np.random.default_rng([seed, 7]), max(8000, configs))
         cal_cfg = pool[planning.spread(np.radians(pool), configs, np.random.default_rng([seed, 8]))]
     elif design != "random":
         raise ValueError(f"unknown design {design!r}")

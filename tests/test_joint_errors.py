@@ -203,7 +203,7 @@ def test_backlash_is_estimated_when_first_points_come_from_the_other_side():
     """Without the unidirectional approach most first points are reached against the sweep: the report
     estimates the last joint's lost motion with a sigma that covers the truth (on 56 sweeps of this sim the
     estimate is too noisy to call 0.005-0.02 deg seen; the sigma says so)."""
-    case = joint_error_case(5, models=("joint-errors",), unidirectional=False)
+    case = joint_error_case(5, models=("joint-errors",), unidirectional=False, design="random")
     cal = case["joint-errors"]["calibration"]
     got = joint_error_report(cal.after, cal.sweeps)["joints"][-1]["backlash"]
     true = case["truth"].backlash_deg[-1]
@@ -218,3 +218,18 @@ def test_bad_map_in_a_copy_does_not_touch_the_original():
     with pytest.raises(InputError, match="distinct"):
         model_from_dict(bad)
     assert model_from_dict(d).joint_errors is not None
+
+
+def test_highest_order_tried_follows_the_spacing_of_the_angles():
+    """metrology.joint_error_orders: a joint seen at 56 evenly spread angles over 160 deg can pin down
+    faster errors (period >= 3 widest gaps of 2.9 deg: up to order 41; 2 angles per pair: 28) than the
+    old count rule gave (56 // 6 = 9); one whose angles leave a 36 deg hole cannot (order 3)."""
+    from metrology.joint_error_orders import MAX_ORDER, _max_orders
+
+    even = np.linspace(-80.0, 80.0, 56)
+    holed = np.concatenate([np.linspace(-80.0, -18.0, 28), np.linspace(18.0, 80.0, 28)])
+    q = np.radians(np.column_stack([even, holed, even[:8].repeat(7)]))
+    orders = _max_orders(q, MAX_ORDER)
+    assert orders[1] == 28
+    assert orders[2] == 3
+    assert orders[3] == 4  # 8 distinct angles: 8 // 2 pairs

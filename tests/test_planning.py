@@ -132,3 +132,21 @@ def test_plan_cli_bad_input_exits_2(tmp_path, capsys, argv, fragment):
     assert main(["plan", "--robot", "ha06", "--count", "5", "-o", str(out), "--pool", "200", *argv]) == 2
     err = capsys.readouterr().err
     assert fragment in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_spread_covers_each_joints_range_evenly():
+    """planning.spread: 56 of 2,000 random configurations whose angles leave no wide gap on any joint (a
+    joint held through its sweep is seen at one angle per configuration; issue 12's joint-error terms
+    are functions of it). A random pick of the same pool leaves gaps about twice as wide."""
+    rng = np.random.default_rng(4)
+    pool = rng.uniform(-1.4, 1.4, (2000, 6))
+    lo, hi = pool.min(axis=0), pool.max(axis=0)
+    chosen = planning.spread(pool, 56, np.random.default_rng(5))
+    assert len(set(chosen.tolist())) == 56
+    random_pick = pool[:56]
+    least = 6 / 57  # every gap 1/57 of its joint's range
+    assert planning.spread_cost(pool[chosen], lo, hi) < 1.25 * least
+    assert planning.spread_cost(random_pick, lo, hi) > 1.6 * least
+    gap = np.diff(np.sort(pool[chosen], axis=0), axis=0).max(axis=0) / (hi - lo)
+    assert gap.max() < 2.5 / 57
+    assert np.diff(np.sort(random_pick, axis=0), axis=0).max(axis=0).min() / (hi - lo).max() > gap.max()
