@@ -150,3 +150,23 @@ def test_spread_covers_each_joints_range_evenly():
     gap = np.diff(np.sort(pool[chosen], axis=0), axis=0).max(axis=0) / (hi - lo)
     assert gap.max() < 2.5 / 57
     assert np.diff(np.sort(random_pick, axis=0), axis=0).max(axis=0).min() / (hi - lo).max() > gap.max()
+
+
+def test_plan_cli_spread_uses_planning_spread(tmp_path, capsys, monkeypatch):
+    """``arcpose plan --index spread`` (and AutoPlan/PlannedSet ``index: spread``) picks by planning.spread."""
+    picked = []
+    real = planning.spread
+
+    def spy(pool, count, rng, **kw):
+        chosen = real(pool, count, rng, **kw)
+        picked.append(np.degrees(pool[chosen]))
+        return chosen
+
+    monkeypatch.setattr(planning, "spread", spy)
+    out = tmp_path / "plan.json"
+    argv = ["plan", "--robot", "ha06", "--count", "12", "--tracker-at", ",".join(map(str, TRACKER))]
+    assert main([*argv, "-o", str(out), "--pool", "150", "--index", "spread"]) == 0
+    capsys.readouterr()
+    q = np.array(json.loads(out.read_text())["joints_deg"])
+    assert len(picked) == 1 and len(q) == 12
+    assert sorted(map(tuple, np.round(q, 6))) == sorted(map(tuple, np.round(picked[0], 6)))

@@ -305,10 +305,11 @@ def register_plan(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--sweep", default="6x20", help="points x step in deg (default 6x20)")
     pl.add_argument(
         "--index",
-        choices=("O1", "O3", "O4", "I"),
+        choices=("O1", "O3", "O4", "I", "spread"),
         default="O1",
-        help="selection criterion: observability index O1 (default), O3, O4, or I (I-optimal: the "
-        "mean predicted position variance over the workspace)",
+        help="selection criterion: observability index O1 (default), O3, O4, I (I-optimal: the "
+        "mean predicted position variance over the workspace), or spread (each joint's angles cover its "
+        "range evenly, for the joint-error model)",
     )
     pl.add_argument("--pool", type=int, default=600, help="random candidates to choose from (default 600)")
     pl.add_argument("--half-angle", type=float, default=30.0, help="reflector acceptance half-angle, deg")

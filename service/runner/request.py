@@ -17,7 +17,7 @@ class PlannedSet(BaseModel):
     model_config = ConfigDict(extra="forbid")
     count: int = Field(ge=3, le=2000)
     seed: int = Field(0, ge=0, le=2**32 - 1)
-    index: Literal["O1", "O3", "O4", "I"] = "O1"
+    index: Literal["O1", "O3", "O4", "I", "spread"] = "O1"
     pool: int = Field(600, ge=10, le=20000)
 
 

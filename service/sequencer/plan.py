@@ -74,7 +74,9 @@ class AutoPlan(BaseModel):
     count: int = Field(56, ge=3, le=2000)
     validation_count: int = Field(56, ge=0, le=2000)
     pool: int = Field(600, ge=10, le=20000)
-    index: Literal["O1", "O3", "O4", "I"] = "O1"  # I: I-optimal, the mean predicted position variance
+    # I: I-optimal, the mean predicted position variance; spread: each joint's angles cover its range evenly
+    # (metrology.planning.spread), for the joint-error model, whose terms are functions of each joint's angle
+    index: Literal["O1", "O3", "O4", "I", "spread"] = "O1"
     seed: int = 0
     tracker_at_mm: tuple[float, float, float] | None = None  # robot base frame; None: ask the cell
     half_angle_deg: float = Field(30.0, gt=0.0, le=90.0)  # the reflector's acceptance half-angle
@@ -294,7 +296,10 @@ def auto_configurations(
         model, auto.pool + auto.validation_count, spec, view, rng, margin_rad(sweep.pre_travel_deg)
     )
     pool, val = pool[: auto.pool], pool[auto.pool :]
-    sel = planning.select(model, pool, auto.count, spec, auto.index)
+    if auto.index == "spread":
+        sel = planning.spread(pool, auto.count, np.random.default_rng([auto.seed, 2]))
+    else:
+        sel = planning.select(model, pool, auto.count, spec, auto.index)
     shown = auto.index if auto.index in planning.INDICES else "O1"  # the index reported
     cal = pool[sel]
     random_index = [

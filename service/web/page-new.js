@@ -19,7 +19,7 @@ function setFields(name, { optional }) {
   const radio = (value, label, checked) => h("label.radio", h("input", { type: "radio", name: id("kind"), value, checked }), ` ${label}`);
   const count = h("input", { id: id("count"), type: "number", min: 3, max: 2000, step: 1, value: 56 });
   const seed = h("input", { id: id("seed"), type: "number", step: 1, value: optional ? 1 : 0 });
-  const index = h("select", { id: id("index") }, ["O1", "O3", "O4", "I"].map((v) => h("option", { value: v }, v)));
+  const index = h("select", { id: id("index") }, ["O1", "O3", "O4", "I", "spread"].map((v) => h("option", { value: v }, v)));
   const pool = h("input", { id: id("pool"), type: "number", min: 10, max: 20000, step: 1, value: 600 });
   const file = h("input", { id: id("file"), type: "file", accept: ".json,application/json" });
   const text = h("textarea", { id: id("joints"), rows: 5, spellcheck: "false",
