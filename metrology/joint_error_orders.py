@@ -4,14 +4,15 @@ Nothing about the error's form is assumed beyond smoothness in the joint's own a
 gets candidate orders 1, 1.5, 2, ... cycles per revolution (half orders because an intermediate gear
 stage need not turn a whole number of times per joint turn, and over a calibrated range of less than
 a turn they also follow other non-integer terms), up to the highest order its angles can pin down:
-one whose period spans ``GAP_SAMPLES`` times the widest gap between the distinct angles the joint
-was seen at (an error that turns faster is free to do anything within that gap), at most
-``max_order``. Evenly spread angles (:func:`metrology.planning.spread`) thus allow higher orders than
-random ones. A greedy forward selection adds, one at a time, the harmonic (a cos and sin pair) that
-most lowers the prediction error of sweeps held out of the fit, in ``folds``-fold cross-validation
-grouped by sweep. It stops when the best addition lowers the held-out error by less than ``gain``
-times the held-out residual variance (a useless pair raises it by about 2 of them; the best of some
-hundreds of useless candidates can still lower it by a few, hence 8).
+one per 6 distinct angles the joint was seen at, or, where they are evenly spread, any order whose
+period spans ``GAP_SAMPLES`` times the widest gap between them (an error that turns faster is free
+to do anything within that gap), at most ``max_order``. Evenly spread angles
+(:func:`metrology.planning.spread`) thus allow higher orders than random ones. A greedy forward
+selection adds, one at a time, the harmonic (a cos and sin pair) that most lowers the prediction
+error of sweeps held out of the fit, in ``folds``-fold cross-validation grouped by sweep. It stops
+when the best addition lowers the held-out error by less than ``gain`` times the held-out residual
+variance (a useless pair raises it by about 2 of them; the best of some hundreds of useless
+candidates can still lower it by a few, hence 8).
 
 The problem is linearised at the fit without joint errors (geometric or compliant): the error terms
 are small angle offsets, so the Jacobian there is exact to first order. Every trial is then a
@@ -34,8 +35,9 @@ MAX_ORDER = 32  # a ceiling: the spacing of each joint's angles sets its own (se
 FOLDS = 5
 GAIN = 8.0
 ORDER_STEP = 0.5  # candidate orders on a half-integer grid: gear stages need not turn whole times per joint turn
-SAMPLES_PER_PAIR = 2  # a harmonic pair (cos, sin) needs at least this many distinct angles of its joint per order
-GAP_SAMPLES = 3.0  # an order is tried only if its period spans this many times the widest gap between angles
+SAMPLES_PER_PAIR = 6  # up to order distinct angles / 6 is always tried (too few angles for any more: see below)
+FEWEST_PER_PAIR = 2  # beyond it, at least this many distinct angles per order,
+GAP_SAMPLES = 3.0  # and a period that spans this many times the widest gap between the joint's angles
 
 
 @dataclass
@@ -65,14 +67,15 @@ def candidate_orders(highest: int) -> list[float]:
 
 
 def _max_orders(joints: Array, max_order: int) -> dict[int, int]:
-    """Highest candidate order of each joint (angles in rad): limited by how many distinct angles it was
-    seen at, and by the widest gap between them (the period must span ``GAP_SAMPLES`` such gaps)."""
+    """Highest candidate order of each joint (angles in rad): distinct angles // ``SAMPLES_PER_PAIR``, or
+    higher where the angles are evenly spread: up to distinct // ``FEWEST_PER_PAIR`` as long as the
+    period spans ``GAP_SAMPLES`` times the widest gap between them. At most ``max_order``."""
     out = {}
     for j in range(joints.shape[1]):
         distinct = np.unique(np.round(joints[:, j], 4))
         gap = float(np.max(np.diff(distinct))) if distinct.size > 1 else math.inf
-        by_gap = 2.0 * math.pi / (GAP_SAMPLES * gap) if gap > 0 else math.inf
-        out[j + 1] = int(min(max_order, MAX_HARMONIC, distinct.size // SAMPLES_PER_PAIR, by_gap))
+        by_gap = min(2.0 * math.pi / (GAP_SAMPLES * gap) if gap > 0 else math.inf, distinct.size // FEWEST_PER_PAIR)
+        out[j + 1] = int(min(max_order, MAX_HARMONIC, max(distinct.size // SAMPLES_PER_PAIR, by_gap)))
     return out
 
 

@@ -223,7 +223,8 @@ def test_bad_map_in_a_copy_does_not_touch_the_original():
 def test_highest_order_tried_follows_the_spacing_of_the_angles():
     """metrology.joint_error_orders: a joint seen at 56 evenly spread angles over 160 deg can pin down
     faster errors (period >= 3 widest gaps of 2.9 deg: up to order 41; 2 angles per pair: 28) than the
-    old count rule gave (56 // 6 = 9); one whose angles leave a 36 deg hole cannot (order 3)."""
+    count rule alone gives (56 // 6 = 9), which stays the floor: a 36 deg hole keeps 9 (the gap rule: 3),
+    and 8 evenly spread angles get 4 (8 // 2) where the count rule would give 1."""
     from metrology.joint_error_orders import MAX_ORDER, _max_orders
 
     even = np.linspace(-80.0, 80.0, 56)
@@ -231,5 +232,5 @@ def test_highest_order_tried_follows_the_spacing_of_the_angles():
     q = np.radians(np.column_stack([even, holed, even[:8].repeat(7)]))
     orders = _max_orders(q, MAX_ORDER)
     assert orders[1] == 28
-    assert orders[2] == 3
-    assert orders[3] == 4  # 8 distinct angles: 8 // 2 pairs
+    assert orders[2] == 9
+    assert orders[3] == 4
