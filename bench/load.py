@@ -40,6 +40,7 @@ import argparse
 import asyncio
 import json
 import math
+import multiprocessing
 import os
 import statistics
 import subprocess
@@ -56,6 +57,8 @@ import _common  # noqa: F401  (sets sys.path: the package and tests/)
 import httpx
 from _common import ROOT
 from crash import PgDatabase, make_server
+from lean_http import HTTPError as LeanHTTPError
+from lean_http import LeanClient
 from test_durability import _body, _configs
 
 RTF = 20.0
@@ -140,20 +143,19 @@ def _cancel(c: httpx.Client, job_id: str) -> None:
 
 async def _client(base: str, paths: list[str], rate: float, seconds: float, offset: float, out: dict) -> None:
     interval = 1.0 / rate
-    limits = httpx.Limits(max_connections=4, max_keepalive_connections=4)
-    async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=limits) as c:
+    c = LeanClient(base, connections=4, timeout=10.0)
+    try:
         t0 = time.perf_counter() + offset
         k = 0
         pending: set[asyncio.Task] = set()
 
         async def one(path: str, scheduled: float) -> None:
             try:
-                r = await c.get(path)
-                ok = r.status_code == 200
-                if not ok:
-                    out["errors"].append(f"{path}: {r.status_code}")
-            except httpx.HTTPError as exc:
-                out["errors"].append(f"{path}: {type(exc).__name__}: {exc}")
+                status = await c.get(path)
+                if status != 200:
+                    out["errors"].append(f"{path}: {status}")
+            except LeanHTTPError as exc:
+                out["errors"].append(f"{path}: {exc}")
                 return
             dt = time.perf_counter() - scheduled
             out["latency"].append(dt)
@@ -174,6 +176,8 @@ async def _client(base: str, paths: list[str], rate: float, seconds: float, offs
             k += 1
         if pending:
             await asyncio.gather(*pending)
+    finally:
+        await c.close()
 
 
 async def _subscriber(base: str, job_id: str, stop: asyncio.Event, out: dict) -> None:
@@ -196,16 +200,35 @@ async def _subscriber(base: str, job_id: str, stop: asyncio.Event, out: dict) ->
             out["sse_errors"].append(f"{type(exc).__name__}: {exc}")
 
 
-async def _load(base: str, job_id: str, rate: float, clients: int, sse: int, seconds: float) -> dict:
-    out: dict[str, Any] = {
-        "sent": 0,
-        "latency": [],
-        "by_path": {},
-        "errors": [],
-        "sse_events": 0,
-        "sse_connected": 0,
-        "sse_errors": [],
-    }
+def _readers(base: str, job_id: str, sse: int, connected, stop, results) -> None:
+    """A process of its own for the ``sse`` event-stream readers (parsing 50 streams costs the
+    client a third of a core, which would otherwise delay the timed GETs' own loop): connects
+    them, sets ``connected``, reads until ``stop``, and puts its counts on ``results``."""
+
+    async def run() -> None:
+        out: dict[str, Any] = {"sse_events": 0, "sse_connected": 0, "sse_errors": []}
+        done = asyncio.Event()
+        subs = [asyncio.create_task(_subscriber(base, job_id, done, out)) for _ in range(sse)]
+        deadline = time.monotonic() + 15
+        while out["sse_connected"] + len(out["sse_errors"]) < sse and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        connected.set()
+        while not stop.is_set():
+            await asyncio.sleep(0.05)
+        done.set()
+        await asyncio.sleep(0.3)
+        for t in subs:
+            t.cancel()
+        await asyncio.gather(*subs, return_exceptions=True)
+        out["cpu_s"] = _own_cpu_s()
+        results.put(out)
+
+    asyncio.run(run())
+
+
+async def _load(base: str, job_id: str, rate: float, clients: int, seconds: float) -> dict:
+    """The timed GETs: ``rate`` per s in all from ``clients`` open-loop clients for ``seconds``."""
+    out: dict[str, Any] = {"sent": 0, "latency": [], "by_path": {}, "errors": []}
     paths = [
         f"/v1/jobs/{job_id}",
         "/v1/jobs?limit=20",
@@ -215,9 +238,6 @@ async def _load(base: str, job_id: str, rate: float, clients: int, sse: int, sec
         "/v1/health",
         "/v1/robots",
     ]
-    stop = asyncio.Event()
-    subs = [asyncio.create_task(_subscriber(base, job_id, stop, out)) for _ in range(sse)]
-    await asyncio.sleep(0.5)  # subscribers connect first
     per = rate / clients
     t_start = time.time()
     await asyncio.gather(
@@ -227,11 +247,6 @@ async def _load(base: str, job_id: str, rate: float, clients: int, sse: int, sec
         )
     )
     t_end = time.time()
-    stop.set()
-    await asyncio.sleep(0.3)
-    for t in subs:
-        t.cancel()
-    await asyncio.gather(*subs, return_exceptions=True)
     out["window"] = (t_start, t_end)
     return out
 
@@ -253,10 +268,19 @@ def part_load(
             # loaded: a job long enough to outlast the load even if the load slows it threefold
             need = math.ceil(3 * (seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
             job = _start_job(c, min(2000, need))
+        mp = multiprocessing.get_context("fork")  # before this process runs an event loop
+        connected, stop, results = mp.Event(), mp.Event(), mp.Queue()
+        readers = mp.Process(target=_readers, args=(srv.url, job, sse, connected, stop, results), daemon=True)
+        readers.start()
+        connected.wait(20)
         pids = {"api": srv.pid} | ({"worker": srv.worker_pid()} if worker == "process" else {})
-        cpu0 = {k: cpu_s(v) for k, v in pids.items()} | {"load generator": _own_cpu_s()}
-        out = asyncio.run(_load(srv.url, job, rate, clients, sse, seconds))
-        cpu1 = {k: cpu_s(v) for k, v in pids.items()} | {"load generator": _own_cpu_s()}
+        pids["SSE readers"] = readers.pid
+        cpu0 = {k: cpu_s(v) for k, v in pids.items()} | {"GET clients": _own_cpu_s()}
+        out = asyncio.run(_load(srv.url, job, rate, clients, seconds))
+        cpu1 = {k: cpu_s(v) for k, v in pids.items()} | {"GET clients": _own_cpu_s()}
+        stop.set()
+        out |= results.get(timeout=30)
+        readers.join(10)
         span = out["window"][1] - out["window"][0]
         cpu = {k: (cpu1[k] - cpu0[k]) / span for k in cpu0}
         with srv.client() as c:
@@ -294,6 +318,9 @@ def part_load(
             "timing_ratio": loaded["mean_s"] / unloaded["mean_s"],
             "points_loaded": loaded["n"],
             "cpu": cpu,
+            "p99_ms_by_route": {
+                path.replace(job, "{id}"): 1000 * _pct(v, 0.99) for path, v in sorted(out["by_path"].items())
+            },
         }
     finally:
         srv.stop()
@@ -611,6 +638,9 @@ def _report_run(f: dict[str, Any], b: dict[str, Any], args: argparse.Namespace) 
         f"{1000 * f['unloaded_in_sweep_s']:.1f} -> {1000 * f['loaded_in_sweep_s']:.1f} ms), "
         f"{f['points_loaded']} points under load"
     )
+    print("      p99 by route: " + ", ".join(f"{k} {v:.0f} ms" for k, v in f["p99_ms_by_route"].items()))
+    if f["errors"]:
+        print(f"      errors, for example: {'; '.join(f['error_examples'][:3])}")
     print(
         "      CPU while loaded (cores): "
         + ", ".join(f"{k} {v:.2f}" for k, v in f["cpu"].items())

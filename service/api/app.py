@@ -3,6 +3,7 @@ the database. Nothing is created at import time."""
 
 from __future__ import annotations
 
+import gc
 import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -59,6 +60,10 @@ def create_app(settings: Settings, worker_pid: int | None = None) -> FastAPI:
         cell = _remote_cell if settings.worker == "process" else _cell_in_process
         try:
             async with cell(app, settings, store, metrics, worker_pid, reads):
+                # Everything built so far (the app, its schemas, the models, the cell) lives as long
+                # as the service: out of the collector's reach, a full collection no longer walks it
+                # and stalls every request for a tenth of a second under load (bench/load.py).
+                gc.freeze()
                 yield
         finally:
             store.close()

@@ -16,6 +16,7 @@ Messages (JSON lines, :mod:`service.worker.protocol`), each request answered on 
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import os
 import signal
@@ -247,6 +248,7 @@ async def serve(settings: Settings) -> int:
     try:
         async with running_cell(settings, store, BusMetrics(bus), tail=tail, notifier=notifier) as (cell, runner, _):
             worker = Worker(settings, store, cell, runner, bus)
+            gc.freeze()  # what lives as long as the worker, out of full collections (as in the API's app)
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, worker.stopping.set)
             protocol.prepare_socket_dir(paths.socket)
