@@ -68,7 +68,7 @@ PACE_GOAL = 1.05  # issue 14: the job's time per point under load within 1.05x o
 API_GOAL = 3.0  # issue 14: GET /v1/jobs/{id} p99 within 3x the bare baseline's
 IDENT_CONFIGS = 112  # issue 14: a job of this size identifies while the API is loaded
 IDENT_RTF = 200.0  # its sim's real-time factor (to reach the identification soon)
-IDENT_LOAD_S = 30.0  # the longest the load runs through the job's end
+IDENT_LOAD_S = 180.0  # s of load at most: identification at nice 10 yields the CPU to the API (30 s was too short)
 
 
 def cpu_s(pid: int) -> float:
@@ -141,7 +141,16 @@ def _cancel(c: httpx.Client, job_id: str) -> None:
 # -- the load ---------------------------------------------------------------------------------------
 
 
-async def _client(base: str, paths: list[str], rate: float, seconds: float, offset: float, out: dict) -> None:
+async def _client(
+    base: str,
+    paths: list[str],
+    rate: float,
+    seconds: float,
+    offset: float,
+    out: dict,
+    stop: asyncio.Event | None = None,
+) -> None:
+    """Open-loop GETs of ``paths`` in turn at ``rate`` per s for ``seconds`` (or until ``stop``)."""
     interval = 1.0 / rate
     c = LeanClient(base, connections=4, timeout=10.0)
     try:
@@ -164,7 +173,7 @@ async def _client(base: str, paths: list[str], rate: float, seconds: float, offs
 
         while True:
             scheduled = t0 + k * interval
-            if scheduled - (t0 - offset) > seconds:
+            if scheduled - (t0 - offset) > seconds or (stop is not None and stop.is_set()):
                 break
             delay = scheduled - time.perf_counter()
             if delay > 0:
@@ -335,6 +344,7 @@ async def _load_through_identification(base: str, job_id: str, rate: float, clie
     out: dict[str, Any] = {"sent": 0, "latency": [], "by_path": {}, "errors": []}
     window: dict[str, float] = {}
     path = f"/v1/jobs/{job_id}"
+    over = asyncio.Event()
 
     async def watch() -> None:
         async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
@@ -347,11 +357,13 @@ async def _load_through_identification(base: str, job_id: str, rate: float, clie
                 elif j["state"] not in ("queued", "running"):
                     window.setdefault("end", now)
                     window["state"] = j["state"]  # type: ignore[assignment]
+                    await asyncio.sleep(1.0)  # the load goes on a moment past the end
+                    over.set()
                     return
                 await asyncio.sleep(0.02)
 
     await asyncio.gather(
-        watch(), *(_client(base, [path], rate / clients, IDENT_LOAD_S, k / rate, out) for k in range(clients))
+        watch(), *(_client(base, [path], rate / clients, IDENT_LOAD_S, k / rate, out, over) for k in range(clients))
     )
     out["window"] = window
     return out
