@@ -210,8 +210,8 @@ async def _subscriber(base: str, job_id: str, stop: asyncio.Event, out: dict) ->
 
 
 def _readers(base: str, job_id: str, sse: int, connected, stop, results) -> None:
-    """A process of its own for the ``sse`` event-stream readers (parsing 50 streams costs the
-    client a third of a core, which would otherwise delay the timed GETs' own loop): connects
+    """A process of its own for the ``sse`` event-stream readers (parsing 50 streams took the
+    readers 0.11-0.14 of a core in this bench's CPU line; in the GETs' loop it would delay them): connects
     them, sets ``connected``, reads until ``stop``, and puts its counts on ``results``."""
 
     async def run() -> None:

@@ -38,7 +38,7 @@ class ReadCache:
 
     MAX_AGE_S = 1.0  # s, the longest an answer is served again
     MAX_ENTRIES = 512
-    MAX_BYTES = 32 * 1024 * 1024  # all kept answers together (a page of 5,000 points is about 1 MB)
+    MAX_BYTES = 32 * 1024 * 1024  # all kept answers together (a 5,000-point page: about 1 MB, not measured)
 
     def __init__(self) -> None:
         self._entries: dict[str, tuple[tuple[int, int], float, bytes]] = {}

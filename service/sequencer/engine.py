@@ -187,8 +187,8 @@ class Engine(SweepMeasuring):
             if self._cancel.is_set():
                 raise Cancelled
             if self.identify:
-                # In a low-priority thread (service/background.py): identification takes 0.1-30 s,
-                # and the loop goes on serving the stop path and the API.
+                # In a low-priority thread (service/background.py): identification takes seconds
+                # (35.8 s in bench/load.py under load), and the loop goes on serving the stop path and the API.
                 calibration = await in_background(self._identify, sweeps)
             if self._cancel.is_set():  # a cancel during identification: the result is discarded
                 raise Cancelled
