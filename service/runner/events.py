@@ -8,6 +8,7 @@ import bisect
 import threading
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 from service.runner.loop_thread import soon_on
@@ -54,9 +55,10 @@ class Notifier:
         for ev in self._waiters.pop(job_id, set()):
             ev.set()
 
-    async def wait(self, job_id: str, timeout_s: float, since: int | None = None) -> None:
+    async def wait(self, job_id: str, timeout_s: float, since: int | None = None) -> bool:
         """Until the next notification of ``job_id`` or ``timeout_s``; at once if one came since
-        ``since`` (default: since this task's previous wait on the job returned)."""
+        ``since`` (default: since this task's previous wait on the job returned). False if it
+        timed out."""
         self._loop = asyncio.get_running_loop()
         task = asyncio.current_task()
         if since is None and task is not None:
@@ -64,13 +66,15 @@ class Notifier:
             since = last[1] if last is not None and last[0] == job_id else None
         try:
             if since is not None and self.version(job_id) > since:
-                return
+                return True
             ev = asyncio.Event()
             self._waiters.setdefault(job_id, set()).add(ev)
             try:
-                await asyncio.wait_for(ev.wait(), timeout_s)
+                async with asyncio.timeout(timeout_s):  # no task per wait (wait_for makes one)
+                    await ev.wait()
+                return True
             except TimeoutError:
-                pass
+                return False
             finally:
                 waiters = self._waiters.get(job_id)
                 if waiters is not None:
@@ -95,13 +99,14 @@ class EventTail:
     MAX = 20_000  # events kept per job; older ones are read from the store
 
     def __init__(self) -> None:
-        self._tails: dict[str, tuple[int, list[int], list[dict[str, Any]]]] = {}
+        # per job: base id, ids, events, and each event's wire form once a reader has asked for it
+        self._tails: dict[str, tuple[int, list[int], list[dict[str, Any]], list[bytes | None]]] = {}
         self._dropped: dict[str, int] = {}
         self._lock = threading.Lock()  # the job's thread adds, the readers' loop reads
 
     def begin(self, job_id: str, base: int) -> None:
         with self._lock:
-            self._tails[job_id] = (base, [], [])
+            self._tails[job_id] = (base, [], [], [])
             self._dropped[job_id] = base
 
     def add(self, job_id: str, event: dict[str, Any]) -> None:
@@ -109,13 +114,14 @@ class EventTail:
             tail = self._tails.get(job_id)
             if tail is None:
                 return
-            _, ids, events = tail
+            _, ids, events, wire = tail
             ids.append(event["id"])
             events.append(event)
+            wire.append(None)
             if len(ids) > self.MAX:
                 cut = len(ids) // 2
                 self._dropped[job_id] = ids[cut - 1]
-                del ids[:cut], events[:cut]
+                del ids[:cut], events[:cut], wire[:cut]
 
     def end(self, job_id: str) -> None:
         with self._lock:
@@ -125,7 +131,7 @@ class EventTail:
     def positions(self) -> dict[str, int]:
         """Each job's tail and the id of its newest event (its base if it has none yet)."""
         with self._lock:
-            return {job: (ids[-1] if ids else base) for job, (base, ids, _) in self._tails.items()}
+            return {job: (ids[-1] if ids else base) for job, (base, ids, *_) in self._tails.items()}
 
     def active(self, job_id: str) -> bool:
         return job_id in self._tails
@@ -136,7 +142,7 @@ class EventTail:
             tail = self._tails.get(job_id)
             if tail is None:
                 return None
-            base, ids, _ = tail
+            base, ids, *_ = tail
             return ids[-1] if ids else base
 
     def after(self, job_id: str, last: int) -> list[dict[str, Any]] | None:
@@ -144,8 +150,23 @@ class EventTail:
             tail = self._tails.get(job_id)
             if tail is None or last < self._dropped[job_id]:
                 return None
-            _, ids, events = tail
+            _, ids, events, _ = tail
             return events[bisect.bisect_right(ids, last) :]
+
+    def wire_after(self, job_id: str, last: int, encode: Callable[[dict[str, Any]], bytes]) -> tuple[bytes, int] | None:
+        """The events past ``last`` in their wire form, joined, and the newest one's id (``last`` if
+        none); None as for :meth:`after`. Each event is encoded once, by the first reader that asks
+        (50 readers of one job share it), under the lock."""
+        with self._lock:
+            tail = self._tails.get(job_id)
+            if tail is None or last < self._dropped[job_id]:
+                return None
+            _, ids, events, wire = tail
+            start = bisect.bisect_right(ids, last)
+            for i in range(start, len(ids)):
+                if wire[i] is None:
+                    wire[i] = encode(events[i])
+            return b"".join(wire[start:]), (ids[-1] if start < len(ids) else last)  # type: ignore[arg-type]
 
 
 class StoreSink:

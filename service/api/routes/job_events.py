@@ -18,8 +18,10 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
 MAX_EVENT_ID = 2**63 - 1  # event ids are the store's 64-bit integers
 
 
-def _sse(event: dict[str, Any]) -> str:
-    return f"id: {event['id']}\nevent: {event['kind']}\ndata: {json.dumps(event['data'], allow_nan=False)}\n\n"
+def _sse(event: dict[str, Any]) -> bytes:
+    """One event in the SSE wire form (UTF-8)."""
+    data = json.dumps(event["data"], allow_nan=False)
+    return f"id: {event['id']}\nevent: {event['kind']}\ndata: {data}\n\n".encode()
 
 
 @router.get(
@@ -43,42 +45,38 @@ async def events(
     async def stream():
         last = start
         idle = 0.0
-        tail = ctx.runner.tail
+        tail, notifier = ctx.runner.tail, ctx.runner.notifier
         while True:
-            # A job running here is served from memory (no store query per event and reader); the
-            # store answers for the rest: replay from far back, or a job that is not running here.
-            batch = tail.after(job_id, last)
-            live = batch is not None
-            if batch is None:
+            # A job running here is served from memory: each event encoded once for all its readers,
+            # and what came since a reader's last wake-up sent as one chunk. The store answers for the
+            # rest: replay from far back, or a job that is not running here.
+            live = tail.wire_after(job_id, last, _sse)
+            if live is not None:
+                chunk, last = live
+            else:
                 batch = await run_in_threadpool(ctx.store.events, job_id, last, 500)
-            for ev in batch:
-                yield _sse(ev)
-                last = ev["id"]
-            if batch:
+                chunk = b"".join(_sse(ev) for ev in batch)
+                last = batch[-1]["id"] if batch else last
+            if chunk:
                 idle = 0.0
+                yield chunk
                 continue
-            if live and tail.active(job_id):
-                if ctx.runner.closing or await request.is_disconnected():
+            if live is None or not tail.active(job_id):
+                job = await run_in_threadpool(ctx.store.get_job, job_id)
+                if job is None or job["state"] in {s.value for s in TERMINAL}:
+                    final = await run_in_threadpool(ctx.store.events, job_id, last, 500)
+                    if final:
+                        yield b"".join(_sse(ev) for ev in final)
                     return
-                await ctx.runner.notifier.wait(job_id, 1.0)
+            if ctx.runner.closing:
+                return  # the service is stopping
+            if not await notifier.wait(job_id, 1.0):  # a quiet second: did the reader leave?
+                if await request.is_disconnected():
+                    return
                 idle += 1.0
                 if idle >= 15.0:
                     idle = 0.0
-                    yield ": keep-alive\n\n"
-                continue
-            job = await run_in_threadpool(ctx.store.get_job, job_id)
-            if job is None or job["state"] in {s.value for s in TERMINAL}:
-                final = await run_in_threadpool(ctx.store.events, job_id, last, 500)
-                for ev in final:
-                    yield _sse(ev)
-                return
-            if ctx.runner.closing or await request.is_disconnected():
-                return  # the service is stopping, or the reader left
-            await ctx.runner.notifier.wait(job_id, 1.0)
-            idle += 1.0
-            if idle >= 15.0:
-                idle = 0.0
-                yield ": keep-alive\n\n"
+                    yield b": keep-alive\n\n"
 
     return StreamingResponse(
         stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
