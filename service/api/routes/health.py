@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 from fastapi import APIRouter, Request, Response
 
 from drivers.interfaces import RobotState, TrackerState
@@ -15,7 +17,7 @@ router = APIRouter(prefix="/v1", tags=["cell"])
 
 
 @router.get("/health", response_model=Health)
-def health() -> Health:
+async def health() -> Health:
     """Liveness: the process answers. Needs no token."""
     return Health()
 
@@ -48,8 +50,9 @@ def ready(request: Request, ctx: Ctx, _: Reader):
 
 
 @router.get("/cell", response_model=CellOut)
-def cell(ctx: Ctx, _: Reader) -> Response:
+async def cell(ctx: Ctx, _: Reader) -> Response:
     """The devices and their states, the robot model and the current job."""
+    # on the event loop: the states are in memory (no thread hop)
     d = ctx.cell.describe()
     current = ctx.runner.current_job
     out = CellOut(
@@ -69,16 +72,19 @@ def _robots(ctx: Ctx) -> dict:
     return models
 
 
+@functools.cache
+def _builtin_joints() -> tuple[tuple[str, int], ...]:
+    """Each built-in model's name and joint count (they never change; building them takes a ms)."""
+    return tuple((name, m.n_joints) for name, m in builtin_models().items())
+
+
 @router.get("/robots", response_model=RobotList)
-def robots(ctx: Ctx, _: Reader) -> Response:
+async def robots(ctx: Ctx, _: Reader) -> Response:
     """The built-in robot models and the cell's own."""
+    own = ctx.cell.model
+    joints = dict(_builtin_joints()) | {own.name: own.n_joints}
     return encoded(
-        RobotList(
-            items=[
-                RobotSummary(name=k, joints=m.n_joints, cell=k == ctx.cell.model.name)
-                for k, m in sorted(_robots(ctx).items())
-            ]
-        )
+        RobotList(items=[RobotSummary(name=k, joints=n, cell=k == own.name) for k, n in sorted(joints.items())])
     )
 
 
