@@ -4,15 +4,18 @@ and two instances claiming 200 queued jobs of 4 cells on one PostgreSQL.
 Part 1 (loopback only; the server is an ``arcpose serve`` subprocess on the sim cell, SQLite in a
 temporary folder, sim real-time factor ``--rtf``, settle 0.05 s):
 
-- unloaded: a job runs alone for ``min(--seconds, 20)`` s; its time per point (the mean interval
-  of consecutive points' ``measured_at``, moves between sweeps included) is the baseline;
 - loaded: a long job runs while ``--clients`` clients send ``--rate`` requests/s in all (open
   loop: each client keeps its own schedule, a latency counts from the scheduled send time) of
   mixed GETs (job, job list, points page, poses, cell, health, robots), and ``--sse`` clients
   follow the job's event stream, for ``--seconds`` s. Figures: requests, errors (a non-200 or a
   transport error; an SSE stream that ends early), p50/p99/max latency, SSE events received,
-  and the job's time per point over the load window as a ratio of the unloaded one (goal: within
-  10 %; issue 14: within 1.05x in each of ``--runs`` runs);
+  and the job's pace (goal: within 10 %; issue 14: within 1.05x in each of ``--runs`` runs);
+- unloaded: then the same job (the same configurations in the same order) runs alone until it
+  has passed the sweeps that the loaded one measured inside the load window. The pace is paired:
+  the loaded job's time from the first point of each of those sweeps to the first point of the
+  next (its points and the move on) summed, over the same sum for the unloaded run; printed as
+  each run's time per point over those sweeps. (Different sweeps take different moves, so a
+  window over other sweeps would compare different work.)
 - the bare baseline (issue 14): a FastAPI app on the same uvicorn whose one route reads one row by
   primary key from SQLite (the loaded run's job document), at the same offered rate from as many
   clients, for as long; the service's ``GET /v1/jobs/{id}`` p99 over the baseline's (goal: 3x).
@@ -47,6 +50,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime
@@ -68,6 +72,7 @@ PACE_GOAL = 1.05  # issue 14: the job's time per point under load within 1.05x o
 API_GOAL = 3.0  # issue 14: GET /v1/jobs/{id} p99 within 3x the bare baseline's
 IDENT_CONFIGS = 112  # issue 14: a job of this size identifies while the API is loaded
 IDENT_RTF = 200.0  # its sim's real-time factor (to reach the identification soon)
+MIN_POINT_S = 0.05  # s, the least a point can take (its settle time): sizes the loaded job
 IDENT_LOAD_S = 180.0  # s of load at most: identification at nice 10 yields the CPU to the API (30 s was too short)
 
 
@@ -108,6 +113,33 @@ def per_point_s(points: list[dict[str, Any]], since: float | None = None, until:
     return {"n": len(ts), "mean_s": (ts[-1] - ts[0]) / (len(ts) - 1), "in_sweep_median_s": statistics.median(within)}
 
 
+def sweep_steps(points: list[dict[str, Any]]) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """Per pair of consecutive sweeps ``(s, next)`` in the order they were measured: the time of
+    ``s``'s first point (epoch s), the time from it to ``next``'s first point (s; ``s``'s points and
+    the move to ``next``), and ``s``'s point count."""
+    first: dict[str, float] = {}
+    count: Counter[str] = Counter()
+    for p in points:
+        t = _t(p)
+        first[p["sweep"]] = min(first.get(p["sweep"], t), t)
+        count[p["sweep"]] += 1
+    order = sorted(first, key=first.__getitem__)
+    return {(a, b): (first[a], first[b] - first[a], count[a]) for a, b in zip(order, order[1:], strict=False)}
+
+
+def paired_pace(loaded: list[dict[str, Any]], unloaded: list[dict[str, Any]], window: tuple[float, float]) -> dict:
+    """The loaded job's time over the sweeps it measured wholly inside ``window`` (epoch s), against
+    the unloaded run's time over the same sweeps and moves (the same configurations in the same
+    order): their ratio, and each run's time per point over them (s)."""
+    lo, un = sweep_steps(loaded), sweep_steps(unloaded)
+    keys = [k for k, (t0, d, _) in lo.items() if window[0] <= t0 and t0 + d <= window[1] and k in un]
+    if len(keys) < 2:
+        raise AssertionError(f"only {len(keys)} sweeps measured in both runs within the window")
+    n = sum(lo[k][2] for k in keys)
+    t_lo, t_un = sum(lo[k][1] for k in keys), sum(un[k][1] for k in keys)
+    return {"sweeps": len(keys), "points": n, "loaded_s": t_lo / n, "unloaded_s": t_un / n, "ratio": t_lo / t_un}
+
+
 def _points(c: httpx.Client, job_id: str) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     while True:
@@ -126,6 +158,18 @@ def _start_job(c: httpx.Client, configs: int) -> str:
         if time.monotonic() > deadline:
             raise AssertionError("the job measured nothing in 60 s")
         time.sleep(0.05)
+    return job_id
+
+
+def _run_until(c: httpx.Client, configs: int, sweeps: int, timeout_s: float) -> str:
+    """A job of ``configs`` configurations, alone, until ``sweeps`` of them are done; then cancelled."""
+    job_id = _start_job(c, configs)
+    deadline = time.monotonic() + timeout_s
+    while c.get(f"/v1/jobs/{job_id}").json()["progress"]["configuration"]["index"] < sweeps:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the unloaded job did not reach {sweeps} sweeps in {timeout_s:.0f} s")
+        time.sleep(0.2)
+    _cancel(c, job_id)
     return job_id
 
 
@@ -266,17 +310,10 @@ def part_load(
     srv = make_server(tmp / "server", f"sqlite:///{tmp / 'load.sqlite'}", rtf, probe=False, worker=worker)
     srv.start()
     try:
+        # loaded: a job long enough to outlast the load even at MIN_POINT_S a point (a settle time)
+        configs = min(2000, math.ceil((seconds + 10.0) / (POINTS * MIN_POINT_S)) + 4)
         with srv.client() as c:
-            # unloaded
-            base_s = min(seconds, 20.0)
-            job = _start_job(c, max(10, math.ceil(base_s / (POINTS * 0.08)) + 4))
-            t0 = time.time()
-            time.sleep(base_s)
-            _cancel(c, job)
-            unloaded = per_point_s(_points(c, job), since=t0, until=t0 + base_s)
-            # loaded: a job long enough to outlast the load even if the load slows it threefold
-            need = math.ceil(3 * (seconds + 10.0) / (POINTS * unloaded["mean_s"])) + 4
-            job = _start_job(c, min(2000, need))
+            job = _start_job(c, configs)
         mp = multiprocessing.get_context("fork")  # before this process runs an event loop
         connected, stop, results = mp.Event(), mp.Event(), mp.Queue()
         readers = mp.Process(target=_readers, args=(srv.url, job, sse, connected, stop, results), daemon=True)
@@ -295,7 +332,15 @@ def part_load(
         with srv.client() as c:
             state = c.get(f"/v1/jobs/{job}").json()["state"]
             _cancel(c, job)
-            loaded = per_point_s(_points(c, job), *out["window"])
+            loaded_points = _points(c, job)
+            loaded = per_point_s(loaded_points, *out["window"])
+            # unloaded: the same configurations in the same order, alone, past the sweeps the load saw
+            steps = sweep_steps(loaded_points)
+            inside = [i for i, (t0, d, _) in enumerate(steps.values()) if t0 + d <= out["window"][1]]
+            twin = _run_until(c, configs, (inside[-1] if inside else 0) + 3, 3 * seconds + 60.0)
+            twin_points = _points(c, twin)
+            unloaded = per_point_s(twin_points)
+            pace = paired_pace(loaded_points, twin_points, out["window"])
         lat = out["latency"]
         job_lat = out["by_path"].get(f"/v1/jobs/{job}", [])
         with srv.client() as c:
@@ -320,12 +365,13 @@ def part_load(
             "sse_errors": len(out["sse_errors"]),
             "sse_error_examples": out["sse_errors"][:5],
             "job_state_during_load": state,
-            "unloaded_per_point_s": unloaded["mean_s"],
-            "loaded_per_point_s": loaded["mean_s"],
+            "unloaded_per_point_s": pace["unloaded_s"],
+            "loaded_per_point_s": pace["loaded_s"],
             "unloaded_in_sweep_s": unloaded["in_sweep_median_s"],
             "loaded_in_sweep_s": loaded["in_sweep_median_s"],
-            "timing_ratio": loaded["mean_s"] / unloaded["mean_s"],
-            "points_loaded": loaded["n"],
+            "timing_ratio": pace["ratio"],
+            "paired_sweeps": pace["sweeps"],
+            "points_loaded": pace["points"],
             "cpu": cpu,
             "p99_ms_by_route": {
                 path.replace(job, "{id}"): 1000 * _pct(v, 0.99) for path, v in sorted(out["by_path"].items())
@@ -645,10 +691,10 @@ def _report_run(f: dict[str, Any], b: dict[str, Any], args: argparse.Namespace) 
         f"{f['sse_errors']} stream errors"
     )
     print(
-        f"      job time per point: {1000 * f['unloaded_per_point_s']:.1f} ms unloaded, "
-        f"{1000 * f['loaded_per_point_s']:.1f} ms loaded (x{f['timing_ratio']:.3f}; within a sweep "
-        f"{1000 * f['unloaded_in_sweep_s']:.1f} -> {1000 * f['loaded_in_sweep_s']:.1f} ms), "
-        f"{f['points_loaded']} points under load"
+        f"      job time per point over the same {f['paired_sweeps']} sweeps and moves: "
+        f"{1000 * f['unloaded_per_point_s']:.1f} ms unloaded, {1000 * f['loaded_per_point_s']:.1f} ms loaded "
+        f"(x{f['timing_ratio']:.3f}; within a sweep, median {1000 * f['unloaded_in_sweep_s']:.1f} -> "
+        f"{1000 * f['loaded_in_sweep_s']:.1f} ms), {f['points_loaded']} points under load"
     )
     print("      p99 by route: " + ", ".join(f"{k} {v:.0f} ms" for k, v in f["p99_ms_by_route"].items()))
     if f["errors"]:
