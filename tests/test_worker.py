@@ -165,13 +165,16 @@ def test_the_socket_is_private_and_a_hostile_local_client_cannot_break_the_worke
         assert c.get("/v1/ready").status_code == 200
 
 
-def test_the_worker_takes_its_priority_over_the_api(server) -> None:
+def test_the_worker_takes_its_priority_over_the_api_and_a_name_of_its_own(server) -> None:
     srv = server(real_time_factor=RTF, worker_nice=-3)
     worker = srv.worker_pid()
     api_nice = os.getpriority(os.PRIO_PROCESS, srv.pid)
     allowed = os.geteuid() == 0
     assert os.getpriority(os.PRIO_PROCESS, worker) == (-3 if allowed else api_nice)
     assert api_nice == 0
+    # and operators can tell the two apart in ps and top
+    assert Path(f"/proc/{worker}/comm").read_text().strip() == "arcpose-worker"
+    assert Path(f"/proc/{srv.pid}/comm").read_text().strip() != "arcpose-worker"
 
 
 def test_a_long_data_folder_puts_the_socket_in_a_private_folder(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ Messages (JSON lines, :mod:`service.worker.protocol`), each request answered on 
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import gc
 import logging
 import os
@@ -278,6 +279,19 @@ def set_priority(nice: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
+WORKER_NAME = b"arcpose-worker"  # its name in ps -o comm, top and pgrep (the API's stays "arcpose")
+
+
+def name_process(name: bytes) -> None:
+    """Name the calling thread, the process's main one here, for ps and top (Linux ``prctl``; at
+    most 15 bytes). Elsewhere, or if refused, the process keeps its name."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(15, ctypes.c_char_p(name[:15]), 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 def fork_worker(settings: Settings) -> int | None:
     """Fork the cell's worker unless a live one holds the lock: the child's pid, or ``None`` (the
     API attaches to the worker that runs). Call before any thread starts (``arcpose serve`` does)."""
@@ -289,6 +303,7 @@ def fork_worker(settings: Settings) -> int | None:
     if pid == 0:  # the worker: it keeps the lock's descriptor until it ends
         code = 1
         try:
+            name_process(WORKER_NAME)
             logging.basicConfig(level=logging.INFO, format="worker %(process)d %(levelname)s %(name)s: %(message)s")
             set_priority(settings.worker_nice)
             code = asyncio.run(serve(settings))
