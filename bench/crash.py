@@ -368,13 +368,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--db", choices=["sqlite", "postgresql", "both"], default="both")
     ap.add_argument("--kills", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--configs", type=int, default=40, help="configurations of the job (default 40)")
+    ap.add_argument(
+        "--configs", type=int, default=None, help="configurations of the job (default 2 per kill + 10, at least 40)"
+    )
     ap.add_argument("--rtf", type=float, default=40.0, help="sim real-time factor (default 40)")
     ap.add_argument("--window", type=float, default=1.0, help="kill within this many s of a run's first point")
     ap.add_argument("--quiet", type=float, default=1.0, help="s to watch the restarted robot for motion")
     ap.add_argument("--sigmas", type=float, default=4.0, help="calibrations agree within this many sigma")
     ap.add_argument("--check", action="store_true", help="exit 1 on a broken promise (default: print it)")
     args = ap.parse_args(argv)
+    if args.configs is None:  # an estimate, not measured: up to a configuration per kill, and its redo
+        args.configs = max(40, 2 * args.kills + 10)
     backends = ["sqlite", "postgresql"] if args.db == "both" else [args.db]
     results: dict[str, Any] = {}
     failed = False
