@@ -2,10 +2,14 @@
 report and the ISO 9283 analysis. It runs in threads of its own at a low CPU priority, so that
 it takes only the CPU that the robot's loop, the API and the stop path leave.
 
-On Linux a thread has a nice value of its own (each thread is a task of the scheduler): these
-threads take ``BACKGROUND_NICE`` at their start, below the worker's own priority (nice -5 by
-default) and the API's (0). Raising a nice value needs no privilege. Elsewhere they keep the
-process's priority.
+On Linux a thread has a scheduling policy and a nice value of its own (each thread is a task of
+the scheduler): these threads take the ``SCHED_IDLE`` policy at their start, which runs them only
+on a CPU that no normal thread wants. (A nice value alone still gives a nice-10 thread about a
+tenth of a CPU that the API wants: the kernel weighs nice 10 at 110 against nice 0 at 1024.)
+Entering it needs no privilege. They also take ``BACKGROUND_NICE``, below the worker's own
+priority (nice -5 by default) and the API's (0), which is what they keep where ``SCHED_IDLE`` is
+refused. Elsewhere they keep the process's priority. A CPU that stays saturated by normal work
+delays them: their work waits, nothing else does.
 """
 
 from __future__ import annotations
@@ -37,11 +41,23 @@ def thread_nice() -> int | None:
         return None
 
 
+def thread_policy() -> int | None:
+    """The calling thread's scheduling policy (``os.SCHED_*``), or None where there is none to read."""
+    try:
+        return os.sched_getscheduler(0)
+    except (OSError, AttributeError):
+        return None
+
+
 def _lower_priority() -> None:
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
     except (OSError, AttributeError) as exc:  # not Linux, or a sandbox that refuses it
         log.info("background thread keeps the process's priority: %s", exc)
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # 0: the calling thread (Linux)
+    except (OSError, AttributeError) as exc:
+        log.info("background thread keeps the normal policy (nice %d): %s", BACKGROUND_NICE, exc)
 
 
 def _executor() -> ThreadPoolExecutor:
