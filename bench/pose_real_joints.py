@@ -35,18 +35,21 @@ from scipy.spatial.transform import Rotation
 
 import simdata
 from metrology.arcfit import fit_arcs
-from metrology.arcfit_joint import fit_free_angle, fit_joint_aware
+from metrology.arcfit_joint import fit_free_angle, fit_joint_aware, held_joint_directions
+from metrology.robot import builtin_model
 
 METHODS = ("true angles", "joint", "ml", "paper", "free")
+NOMINAL = builtin_model("ha06")
 
 
 def seed_data(seed: int, count: int, unidirectional: bool):
-    """Read-back and true last-joint angles (B, m) rad, points (B, m, 3) mm, true {E} poses (B, 4, 4)."""
+    """Read-back and true last-joint angles (B, m) rad, points (B, m, 3) mm, true {E} poses (B, 4, 4),
+    read-back joints (B, m, n) rad."""
     rng = np.random.default_rng(1000 + seed)
     robot = simdata.perturbed(simdata.ha06(), rng)
     joints = simdata.realistic_joints(rng)
     configs = simdata.configurations(rng, count)
-    read, true, pts, poses = [], [], [], []
+    read, true, pts, poses, full = [], [], [], [], []
     previous = None
     for c in configs:
         s = simdata.real_sweep(robot, c, rng, joints, unidirectional=unidirectional, previous_deg=previous)
@@ -55,7 +58,8 @@ def seed_data(seed: int, count: int, unidirectional: bool):
         true.append(np.radians(s.true_deg[:, -1]))
         pts.append(s.xyz)
         poses.append(robot.fk(s.true_deg[0]))
-    return np.array(read), np.array(true), np.array(pts), np.array(poses)
+        full.append(np.radians(s.read_deg))
+    return np.array(read), np.array(true), np.array(pts), np.array(poses), np.array(full)
 
 
 def errors_in_e(poses: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,9 +80,11 @@ def run(seeds: int, count: int, unidirectional: bool) -> dict:
     out: dict = {k: {"dp": [], "dw": []} for k in METHODS}
     z, resid, t_joint = [], {"joint": [], "free": []}, []
     for seed in range(seeds):
-        read, true, pts, poses = seed_data(seed, count, unidirectional)
+        read, true, pts, poses, full = seed_data(seed, count, unidirectional)
         t0 = time.perf_counter()
-        joint = fit_joint_aware(list(pts), list(read))
+        # The held joints' directions from the nominal model at the read-back joints (not the truth).
+        held = held_joint_directions(NOMINAL, list(full), list(pts))
+        joint = fit_joint_aware(list(pts), list(read), held=held)
         t_joint.append(time.perf_counter() - t0)
         free = fit_free_angle(list(pts), list(read))
         fits = {

@@ -34,11 +34,14 @@ from typing import Any
 import numpy as np
 
 from metrology.arcfit import fit_arcs
+from metrology.chain import link_frames
 from metrology.frames import Array, exp_so3, skew
 from metrology.joint_errors import harmonic_basis
 from metrology.minimize_1d import bounded_minimum
+from metrology.robot import RobotModel
 
 TAU_MIN, TAU_MAX = 1e-7, 0.05  # rad: the search range of the angle spreads
+JITTER_MIN, JITTER_MAX = 1e-8, 1e-3  # rad: the search range of the held joints' jitter spread
 NOISE_GUESS_MM = 0.01  # a tracker's noise, only to place the spread search's range when it is pooled
 MAX_ORDER = 8  # highest Fourier order tried for the last joint's map
 MIN_SWEEPS_FOR_MAP = 8  # fewer sweeps than this sample a map too thinly: no map
@@ -64,6 +67,7 @@ class AngleModel:
     tau_first: float  # spread of the first point's (backlash side)
     sigma: float | None  # pooled point noise when estimated, else None (given)
     scores: dict[int, float] = field(default_factory=dict)  # held-out score per map order
+    jitter: float = 0.0  # rad: spread of the held joints' non-repeatable angle errors (0: not modelled)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``fit`` block of ``arcpose.poses/1`` (degrees, mm)."""
@@ -84,6 +88,7 @@ class AngleModel:
         }
         if self.sigma is not None:
             out["pooled_sigma_mm"] = self.sigma
+        out["held_joint_jitter_deg"] = math.degrees(self.jitter)
         return out
 
     def error(self, q: Array) -> Array:
@@ -109,6 +114,7 @@ class _Group:
     rot: Array  # (G, k, 3, 3)
     rad: Array  # (G, k)
     d: Array  # (G, m - 1)
+    held: Array  # (G, k, m, 3, J) mm/rad: each point's displacement per radian of each held joint (J may be 0)
 
     @property
     def m(self) -> int:
@@ -128,7 +134,13 @@ class _Group:
         return np.concatenate([np.zeros((self.d.shape[0], 1)), self.d], axis=1)
 
 
-def _groups(points: Sequence[Array], angles: Sequence[Array], w: Array, motions: Sequence | None) -> list[_Group]:
+def _groups(
+    points: Sequence[Array],
+    angles: Sequence[Array],
+    w: Array,
+    motions: Sequence | None,
+    held: Sequence[Array] | None = None,
+) -> list[_Group]:
     """Sweeps gathered into motions (same key: the same joint motion seen by several reflectors),
     and motions into groups of equal reflector and point counts."""
     keys = list(range(len(points))) if motions is None else list(motions)
@@ -146,6 +158,10 @@ def _groups(points: Sequence[Array], angles: Sequence[Array], w: Array, motions:
         q = np.stack([np.asarray(angles[u[0]], float) for u in units])
         ml = fit_arcs(pts.reshape(-1, m, 3), np.repeat(q, k, axis=0), "ml")
         g = len(units)
+        if held is None:
+            hj = np.zeros((g, k, m, 3, 0))
+        else:
+            hj = np.stack([[np.asarray(held[i], float).reshape(m, 3, -1) for i in u] for u in units])
         out.append(
             _Group(
                 np.arange(uid, uid + g),
@@ -158,6 +174,7 @@ def _groups(points: Sequence[Array], angles: Sequence[Array], w: Array, motions:
                 ml.rotation.reshape(g, k, 3, 3),
                 ml.radius.reshape(g, k),
                 np.zeros((g, m - 1)),
+                hj,
             )
         )
         uid += g
@@ -173,8 +190,40 @@ def _prior_precision(m: int, tau: float, tau1: float) -> tuple[Array, float]:
     return prec, logdet
 
 
-def _linearise(g: _Group, basis: Array | None, coeffs: Array):
-    """Whitened residuals (G, 3km), Jacobians in the local unknowns (G, 3km, 7k + m - 1) and in the map."""
+def _jitter_whitener(g: _Group, rho: float) -> tuple[Array | None, float]:
+    """The point-noise whitening of each sweep when the held joints jitter, and the log det of the
+    noise covariance (in units of ``w``^2, over every sweep).
+
+    Besides its own noise, point k is displaced by A_k (u_k - u_1): u_k, the held joints'
+    non-repeatable angle errors at point k, spread ``rho`` (rad, each joint); A_k = ``g.held``, the
+    point's displacement per radian of each held joint. The first point's errors are in the truth
+    ({E} is the pose at the first point), so every other point carries them. The noise covariance
+    of a sweep's 3m coordinates is w^2 (I + (rho/w)^2 D), D_kl = A_k A_l^T (1 + [k = l]) for
+    k, l > 1, zero on the first point. Returns (G, k, 3m, 3m) inverse Cholesky factors (None
+    without jitter) and the log det."""
+    nj = g.held.shape[-1]
+    if rho <= 0.0 or nj == 0:
+        return None, 0.0
+    gsz, k, m = g.pts.shape[:3]
+    a = g.held.copy()
+    a[:, :, 0] = 0.0
+    b = np.swapaxes(a, 3, 4)  # (G, k, m, J, 3)
+    flat = a.reshape(gsz, k, 3 * m, nj)
+    d = flat @ np.swapaxes(flat, 2, 3)  # the first point's share, common to the others
+    own = a @ b  # (G, k, m, 3, 3)
+    for i in range(1, m):
+        d[:, :, 3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += own[:, :, i]
+    r2 = (rho / g.w) ** 2  # (G, k)
+    cov = np.eye(3 * m) + r2[..., None, None] * d
+    chol = np.linalg.cholesky(cov)
+    logdet = 2.0 * float(np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum())
+    return np.linalg.inv(chol), logdet
+
+
+def _linearise(g: _Group, basis: Array | None, coeffs: Array, white: Array | None = None):
+    """Whitened residuals (G, 3km), Jacobians in the local unknowns (G, 3km, 7k + m - 1) and in the map.
+
+    ``white``: (G, k, 3m, 3m) point-noise whitening of :func:`_jitter_whitener` (None: independent points)."""
     ang = g.dq + g.d_full()
     if basis is not None:
         e = basis @ coeffs  # (G, m)
@@ -198,10 +247,15 @@ def _linearise(g: _Group, basis: Array | None, coeffs: Array):
     for i in range(1, m):
         jac[:, :, i, :, 7 * k + i - 1] = rt[:, :, i]
     jac /= w4[..., None]
+    if white is not None:
+        res = (white @ res.reshape(gsz, k, 3 * m, 1)).reshape(res.shape)
+        jac = (white @ jac.reshape(gsz, k, 3 * m, nl)).reshape(jac.shape)
     jc = None
     if basis is not None:
         db = basis - basis[:, :1]  # (G, m, 2H)
         jc = rt[..., None] * db[:, None, :, None, :] / w4[..., None]
+        if white is not None:
+            jc = (white @ jc.reshape(gsz, k, 3 * m, -1)).reshape(jc.shape)
         jc = jc.reshape(gsz, 3 * k * m, -1)
     return res.reshape(gsz, 3 * k * m), jac.reshape(gsz, 3 * k * m, nl), jc
 
@@ -223,21 +277,26 @@ def _solve(
     coeffs: Array,
     tau: float,
     tau1: float,
+    rho: float = 0.0,
     fit_map: bool = True,
     iters: int = MAX_ITERS,
 ) -> _State:
     """Gauss-Newton over every motion's (P, rotation, r per reflector; d) and the shared map;
-    updates ``groups``."""
+    updates ``groups``. ``rho``: the held joints' jitter spread (mm, or in units of the noise when
+    pooled), see :func:`_jitter_whitener`."""
     nc = 2 * len(harmonics)
     bases = [harmonic_basis(g.q, harmonics) if nc else None for g in groups]
+    whites = [_jitter_whitener(g, rho) for g in groups]
+    logdet_n = sum(ld for _, ld in whites)
     coeffs = coeffs.copy()
     for it in range(iters + 1):
-        chi2 = logdet_h = logdet_c = 0.0
+        chi2 = logdet_h = 0.0
+        logdet_c = logdet_n
         s_mat = np.zeros((nc, nc))
         s_rhs = np.zeros(nc)
         parts = []
-        for g, basis in zip(groups, bases, strict=True):
-            res, jac, jc = _linearise(g, basis, coeffs)
+        for g, basis, (white, _) in zip(groups, bases, whites, strict=True):
+            res, jac, jc = _linearise(g, basis, coeffs, white)
             prec, ldc = _prior_precision(g.m, tau, tau1)
             nl, a0 = g.n_local, 7 * g.k
             jt = np.swapaxes(jac, 1, 2)
@@ -304,43 +363,54 @@ def _select_spreads(
     pooled: bool,
     log_w2: float,
     scale: float,
-    near: tuple[float, float] | None = None,
-) -> tuple[float, float, _State]:
-    """tau and tau_first (rad) maximising the restricted likelihood, by alternating 1-D searches
-    over the whole range, or within a factor e^2 of the two ``near`` (earlier estimates)."""
+    near: tuple[float, float, float] | None = None,
+) -> tuple[float, float, float, _State]:
+    """tau and tau_first (rad) and the held joints' jitter rho (mm; all in units of the noise when
+    pooled) maximising the restricted likelihood, by alternating 1-D searches over the whole range,
+    or within a factor e^2 of the three ``near`` (earlier estimates)."""
     nc = 2 * len(harmonics)
     coeffs = np.zeros(nc)
-    lo, hi = math.log(TAU_MIN * scale), math.log(TAU_MAX * scale)
-    if near is not None:
-        ends = [math.log(v) for v in near]
-        lo, hi = max(lo, min(ends) - NEAR_LOG), min(hi, max(ends) + NEAR_LOG)
-    cache: dict[tuple[float, float], float] = {}
+    ranges = {
+        "tau": (math.log(TAU_MIN * scale), math.log(TAU_MAX * scale)),
+        "rho": (math.log(JITTER_MIN * scale), math.log(JITTER_MAX * scale)),
+    }
+    cache: dict[tuple[float, float, float], float] = {}
 
-    def cost(tau: float, tau1: float) -> float:
-        key = (round(tau, 15), round(tau1, 15))
+    def cost(tau: float, tau1: float, rho: float) -> float:
+        key = (round(tau, 15), round(tau1, 15), round(rho, 15))
         if key not in cache:
-            st = _solve(groups, harmonics, coeffs, tau, tau1, iters=SEARCH_ITERS)
+            st = _solve(groups, harmonics, coeffs, tau, tau1, rho, iters=SEARCH_ITERS)
             cache[key] = _neg_loglik(st, nc, pooled, log_w2)
         return cache[key]
 
-    def search(f) -> float:
+    def search(f, kind: str, around: float | None) -> float:
         # The likelihood can have two valleys (angle errors as noise, or as angle errors): a coarse
         # grid first, from small spreads up (each fit starts from the last), then a local search.
         # Within the narrow range of a second search the grid is three points.
-        step = GRID_STEP if near is None else (hi - lo) / 2
+        lo, hi = ranges[kind]
+        if around is not None:
+            c = math.log(around)
+            lo, hi = max(lo, c - NEAR_LOG), min(hi, c + NEAR_LOG)
+        step = GRID_STEP if around is None else (hi - lo) / 2
         grid = np.linspace(lo, hi, max(3, int(math.ceil((hi - lo) / step)) + 1))
         best = int(np.argmin([f(x) for x in grid]))
         a, b = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
         return math.exp(bounded_minimum(f, a, b, xatol=0.3))
 
-    if near is None:  # a first estimate: one spread for all points
-        tau = tau1 = search(lambda x: cost(math.exp(x), math.exp(x)))
-    else:  # refined: the first point's spread, then the others'
-        tau, tau1 = near
-        tau1 = search(lambda x: cost(tau, math.exp(x)))
-        tau = search(lambda x: cost(math.exp(x), tau1))
-    st = _solve(groups, harmonics, coeffs, tau, tau1)
-    return tau, tau1, st
+    jitter = any(g.held.shape[-1] for g in groups)  # without the held joints' directions: no such term
+    if near is None:  # a first estimate: one spread for all points, then the jitter
+        rho = JITTER_MIN * scale if jitter else 0.0
+        tau = tau1 = search(lambda x: cost(math.exp(x), math.exp(x), rho), "tau", None)
+        if jitter:
+            rho = search(lambda x: cost(tau, tau1, math.exp(x)), "rho", None)
+    else:  # refined: the first point's spread, then the others', then the jitter
+        tau, tau1, rho = near
+        tau1 = search(lambda x: cost(tau, math.exp(x), rho), "tau", tau1)
+        tau = search(lambda x: cost(math.exp(x), tau1, rho), "tau", tau)
+        if jitter:
+            rho = search(lambda x: cost(tau, tau1, math.exp(x)), "rho", rho)
+    st = _solve(groups, harmonics, coeffs, tau, tau1, rho)
+    return tau, tau1, rho, st
 
 
 @dataclass
@@ -362,7 +432,7 @@ def _folds(groups: list[_Group], fold: Array) -> list[_Fold]:
     return out
 
 
-def _heldout_score(fold: _Fold, harmonics: tuple[int, ...], tau: float, tau1: float, pooled: bool) -> float:
+def _heldout_score(fold: _Fold, harmonics: tuple[int, ...], tau: float, tau1: float, rho: float, pooled: bool) -> float:
     """Marginal log-likelihood of the fold's held-out sweeps when the map is fitted on its others.
 
     The fits start from the previous (lower) order's, so that each order costs few iterations."""
@@ -372,12 +442,12 @@ def _heldout_score(fold: _Fold, harmonics: tuple[int, ...], tau: float, tau1: fl
     if h_prev:  # cos and sin blocks of the lower order, padded with zeros
         start[:h_prev], start[nc // 2 : nc // 2 + h_prev] = fold.coeffs[:h_prev], fold.coeffs[h_prev:]
     if nc:
-        st = _solve(fold.train, harmonics, start, tau, tau1, iters=CV_ITERS)
+        st = _solve(fold.train, harmonics, start, tau, tau1, rho, iters=CV_ITERS)
         fold.coeffs = st.coeffs
     else:
-        st = _solve(fold.train, harmonics, start, tau, tau1, fit_map=False, iters=CV_ITERS)
+        st = _solve(fold.train, harmonics, start, tau, tau1, rho, fit_map=False, iters=CV_ITERS)
     sigma2 = st.chi2 / (st.n_res - st.n_local - nc) if pooled else 1.0
-    ht = _solve(fold.held, harmonics, st.coeffs, tau, tau1, fit_map=False, iters=CV_ITERS)
+    ht = _solve(fold.held, harmonics, st.coeffs, tau, tau1, rho, fit_map=False, iters=CV_ITERS)
     k = ht.n_res - ht.n_local  # the angle errors' scale cancels between their prior and the Hessian
     return -0.5 * (ht.chi2 / sigma2 + k * math.log(sigma2) + ht.logdet_c + ht.logdet_h)
 
@@ -419,6 +489,7 @@ def fit_joint_aware(
     max_order: int = MAX_ORDER,
     seed: int = 0,
     motions: Sequence | None = None,
+    held: Sequence[Array] | None = None,
 ) -> JointArcFit:
     """Fit every sweep of a batch jointly (see the module docstring).
 
@@ -426,12 +497,15 @@ def fit_joint_aware(
     angles, rad. ``sigma``: point noise per axis (mm), one value or one per sweep, or None to
     estimate one pooled value. ``motions``: one hashable key per sweep; sweeps with the same key
     are one motion of the joint seen by several reflectors, and share its angle errors (None:
-    every sweep is its own motion). Sweeps must already have passed the motion checks.
+    every sweep is its own motion). ``held``: B arrays (m_b, 3, J) mm/rad, each point's
+    displacement per radian of each joint held still (:func:`held_joint_directions`); with them the
+    held joints' non-repeatable errors are a noise term of their own, one spread pooled over the
+    batch (None: no such term). Sweeps must already have passed the motion checks.
     """
     nb = len(points)
     pooled = sigma is None
     w = np.ones(nb) if pooled else np.broadcast_to(np.asarray(sigma, dtype=float), (nb,)).copy()
-    groups = _groups(points, angles, w, motions)
+    groups = _groups(points, angles, w, motions, held)
     log_w2 = float(sum(3 * len(p) * math.log(w[i] ** 2) for i, p in enumerate(points)))
     # Spreads in units of the noise when pooled (the fit depends on their ratio only).
     tau_scale = 1.0 / NOISE_GUESS_MM if pooled else 1.0
@@ -440,27 +514,27 @@ def fit_joint_aware(
     orders = _orders(n_motions, n_diffs, max_order)
     scores: dict[int, float] = {}
     first = tuple(range(1, min(FIRST_ORDER, max(orders)) + 1))
-    tau, tau1, _ = _select_spreads(groups, first, pooled, log_w2, tau_scale)
+    tau, tau1, rho, _ = _select_spreads(groups, first, pooled, log_w2, tau_scale)
     if len(orders) > 1:
         rng = np.random.default_rng(seed)
         folds = _folds(groups, rng.permutation(n_motions) % FOLDS)
         for order in orders:
             harm = tuple(range(1, order + 1))
-            scores[order] = sum(_heldout_score(f, harm, tau, tau1, pooled) for f in folds)
+            scores[order] = sum(_heldout_score(f, harm, tau, tau1, rho, pooled) for f in folds)
             if order - max(scores, key=lambda k: scores[k]) >= PATIENCE:
                 break  # the held-out score has stopped improving
         order = max(scores, key=lambda k: scores[k])
     else:
         order = orders[0]
     harm = tuple(range(1, order + 1))
-    tau, tau1, st = _select_spreads(groups, harm, pooled, log_w2, tau_scale, near=(tau, tau1))
+    tau, tau1, rho, st = _select_spreads(groups, harm, pooled, log_w2, tau_scale, near=(tau, tau1, rho))
     nc = 2 * len(harm)
     s2 = st.chi2 / (st.n_res - st.n_local - nc) if pooled else 1.0
     sig_pooled = math.sqrt(s2) if pooled else None
-    return _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb)
+    return _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb, rho)
 
 
-def _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb) -> JointArcFit:
+def _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb, rho=0.0) -> JointArcFit:
     nc = 2 * len(harm)
     pos = np.zeros((nb, 3))
     rot = np.zeros((nb, 3, 3))
@@ -472,7 +546,9 @@ def _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb) -> Join
     s_inv = st.coeff_cov_unit
     for g in groups:
         basis = harmonic_basis(g.q, harm) if nc else None
-        res, jac, jc = _linearise(g, basis, coeffs)
+        white, _ = _jitter_whitener(g, rho)
+        _, jac, jc = _linearise(g, basis, coeffs, white)
+        res, _, _ = _linearise(g, basis, coeffs)  # the points' own residuals, not whitened
         prec, _ = _prior_precision(g.m, tau, tau1)
         a0 = 7 * g.k
         jt = np.swapaxes(jac, 1, 2)
@@ -505,6 +581,7 @@ def _collect(groups, st, harm, tau, tau1, s2, sig_pooled, w, scores, nb) -> Join
         tau1 * (math.sqrt(s2) if sig_pooled is not None else 1.0),
         sig_pooled,
         scores,
+        rho * (math.sqrt(s2) if sig_pooled is not None else 1.0),
     )
     return JointArcFit(pos, rot, rad, cov, sigma, ssr, np.sqrt(ssr / m_pts), corr, model)
 
@@ -521,3 +598,33 @@ def fit_free_angle(points: Sequence[Array], angles: Sequence[Array]) -> JointArc
     dof = st.n_res - st.n_local - sum((g.m - 1) * len(g.uid) for g in groups)
     s2 = st.chi2 / dof
     return _collect(groups, st, (), FREE_TAU, FREE_TAU, s2, math.sqrt(s2), np.ones(nb), {}, nb)
+
+
+def held_joint_directions(model: RobotModel, joints: Sequence[Array], points: Sequence[Array]) -> list[Array]:
+    """Each point's displacement per radian of each joint held still during its sweep (all but the
+    last), in {S}: z_i x (p - o_i), mm/rad, (m_b, 3, n - 1) per sweep.
+
+    The axes z_i and their points o_i come from the nominal ``model`` at the read-back ``joints``
+    (B arrays (m_b, n), rad), placed in {S} by the rigid transform that best maps the model's {E}
+    origins onto the measured ``points`` (B arrays (m_b, 3), mm); p is the measured point. The
+    directions only weight a noise term, so the model's millimetre errors do not matter."""
+    n = model.n_joints
+    q = np.concatenate([np.atleast_2d(np.asarray(j, float)) for j in joints])
+    pts = np.concatenate([np.asarray(p, float) for p in points])
+    frames = link_frames(model.vector(), n, q)  # (N, n + 1, 4, 4), base frame
+    tip = frames[:, n, :3, 3]
+    # Kabsch: {S} = R base + t, from the model's tool points to the measured points.
+    cb, cs = tip.mean(0), pts.mean(0)
+    u, _, vt = np.linalg.svd((tip - cb).T @ (pts - cs))
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    rot = vt.T @ fix @ u.T
+    axes = frames[:, : n - 1, :3, 2] @ rot.T  # (N, n - 1, 3)
+    origins = (frames[:, : n - 1, :3, 3] - cb) @ rot.T + cs
+    dirs = np.cross(axes, pts[:, None, :] - origins)  # (N, n - 1, 3)
+    dirs = np.swapaxes(dirs, 1, 2)
+    out, at = [], 0
+    for p in points:
+        m = len(p)
+        out.append(dirs[at : at + m])
+        at += m
+    return out
