@@ -17,7 +17,11 @@ Errors are in the true {E}'s axes: origin (um) and spin, the rotation about z of
 paper in either, also on data taken without a unidirectional approach (the first point of a sweep
 may sit on the other side of the backlash); z-scores of the reported covariance (per component,
 {S} axes) with std 0.9-1.1; and, as the real-sweep check, the joint fit's residual RMS <= 1.6x that
-of the free-angle fit of the same points.
+of the free-angle fit of the same points. The joint fit is given each point's displacement per
+radian of the joints held still, from the nominal HA-06 at the read-back joints
+(``held_joint_directions``), so that their non-repeatable errors are a noise term of their own.
+Last, the same cell with ideal joints: the joint fit against the known-angle fit (at the bound
+there), goal <= 1.1 in position and spin.
 
     python bench/pose_real_joints.py [--seeds 20] [--sweeps 112] [--check]
 """
@@ -42,12 +46,12 @@ METHODS = ("true angles", "joint", "ml", "paper", "free")
 NOMINAL = builtin_model("ha06")
 
 
-def seed_data(seed: int, count: int, unidirectional: bool):
+def seed_data(seed: int, count: int, unidirectional: bool, scale: float = 1.0):
     """Read-back and true last-joint angles (B, m) rad, points (B, m, 3) mm, true {E} poses (B, 4, 4),
     read-back joints (B, m, n) rad."""
     rng = np.random.default_rng(1000 + seed)
     robot = simdata.perturbed(simdata.ha06(), rng)
-    joints = simdata.realistic_joints(rng)
+    joints = simdata.realistic_joints(rng, scale=scale)
     configs = simdata.configurations(rng, count)
     read, true, pts, poses, full = [], [], [], [], []
     previous = None
@@ -76,11 +80,11 @@ def z_scores(poses: np.ndarray, position: np.ndarray, rotation: np.ndarray, cov:
     return np.concatenate([dp, dw], axis=1) / np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
 
 
-def run(seeds: int, count: int, unidirectional: bool) -> dict:
+def run(seeds: int, count: int, unidirectional: bool, scale: float = 1.0) -> dict:
     out: dict = {k: {"dp": [], "dw": []} for k in METHODS}
     z, resid, t_joint = [], {"joint": [], "free": []}, []
     for seed in range(seeds):
-        read, true, pts, poses, full = seed_data(seed, count, unidirectional)
+        read, true, pts, poses, full = seed_data(seed, count, unidirectional, scale)
         t0 = time.perf_counter()
         # The held joints' directions from the nominal model at the read-back joints (not the truth).
         held = held_joint_directions(NOMINAL, list(full), list(pts))
@@ -155,6 +159,23 @@ def main(argv: list[str]) -> int:
             print(goals.check("residual RMS joint / free-angle", ratio, "<= 1.6", ratio <= 1.6))
         print(goals.check(f"joint / paper, position RMS{tag}", j["pos"] / p["pos"], "<= 1", j["pos"] <= p["pos"]))
         print(goals.check(f"joint / paper, spin RMS{tag}", j["spin"] / p["spin"], "<= 1", j["spin"] <= p["spin"]))
+    # The same cell with ideal joints: the known-angle fit of the read-back angles is then at the
+    # Cramer-Rao bound, and the joint fit with its held joints' term must stay there.
+    res = run(args.seeds, args.sweeps, True, scale=0.0)
+    base = res["true angles"]
+    print(f"\nideal joints: {args.seeds} seeds x {args.sweeps} sweeps, same cell (the known-angle fit is at the bound)")
+    print(f"{'':14}{'position um':>13}{'x true':>8}{'spin mdeg':>11}{'x true':>8}")
+    for k in ("true angles", "joint"):
+        r = res[k]
+        print(
+            f"{k:14}{r['pos'] * 1e3:13.2f}{r['pos'] / base['pos']:8.3f}"
+            f"{np.degrees(r['spin']) * 1e3:11.3f}{r['spin'] / base['spin']:8.3f}"
+        )
+    zs = res["z"].std(axis=0)
+    print("z-score std per component (x, y, z, rx, ry, rz of {S}): " + ", ".join(f"{v:.3f}" for v in zs))
+    r_pos, r_spin = res["joint"]["pos"] / base["pos"], res["joint"]["spin"] / base["spin"]
+    print(goals.check("ideal joints: joint / known-angle, position RMS", r_pos, "<= 1.1", r_pos <= 1.1))
+    print(goals.check("ideal joints: joint / known-angle, spin RMS", r_spin, "<= 1.1", r_spin <= 1.1))
     return goals.finish(argv)
 
 

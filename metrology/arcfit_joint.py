@@ -14,10 +14,17 @@ side of the backlash. The model of sweep b, point k (mm, rad)::
   spread ``tau``, the first point's with spread ``tau_first`` (backlash when the sweep was not
   approached from its own direction).
 - ``sigma`` is the point noise: given, or one pooled value estimated with the rest.
+- optionally, the joints held still move too: each by its own non-repeatable error at each point
+  (spread ``rho``, one value for all of them, pooled over the batch), which displaces point k by
+  ``A_k (u_k - u_1)``, ``A_k`` the point's displacement per radian of each held joint (from a
+  nominal model: :func:`held_joint_directions`). The first point's errors are in the truth ({E} is
+  the pose there), so all other points carry them: a correlated, anisotropic noise term that an
+  isotropic noise model would take for noise of every point, inflating the origin's covariance.
 
-Everything is decided from the data: ``tau``, ``tau_first`` (and ``sigma``) maximise the
-restricted (Laplace) likelihood; the map's order is the one that best predicts held-out sweeps
-(k-fold cross-validation over sweeps, scored by their marginal likelihood). With ideal joints
+Everything is decided from the data: ``tau``, ``tau_first`` (``rho``, and ``sigma``) maximise the
+restricted (Laplace) likelihood (``rho`` is told from ``sigma`` by its directions, which differ
+from point to point and from sweep to sweep); the map's order is the one that best predicts
+held-out sweeps (k-fold cross-validation over sweeps, scored by their marginal likelihood). With ideal joints
 this finds tau ~ 0 and no map, which is the known-angle maximum-likelihood fit (at the
 Cramér-Rao bound); with unexplained angle errors large, the points' angles become free (a
 free-angle circle fit). The pose covariance is the inverse Hessian of the model it used,
@@ -191,30 +198,30 @@ def _prior_precision(m: int, tau: float, tau1: float) -> tuple[Array, float]:
 
 
 def _jitter_whitener(g: _Group, rho: float) -> tuple[Array | None, float]:
-    """The point-noise whitening of each sweep when the held joints jitter, and the log det of the
-    noise covariance (in units of ``w``^2, over every sweep).
+    """The point-noise whitening of each motion when the held joints jitter, and the log det of the
+    noise covariance (in units of ``w``^2, over every motion).
 
     Besides its own noise, point k is displaced by A_k (u_k - u_1): u_k, the held joints'
     non-repeatable angle errors at point k, spread ``rho`` (rad, each joint); A_k = ``g.held``, the
     point's displacement per radian of each held joint. The first point's errors are in the truth
-    ({E} is the pose at the first point), so every other point carries them. The noise covariance
-    of a sweep's 3m coordinates is w^2 (I + (rho/w)^2 D), D_kl = A_k A_l^T (1 + [k = l]) for
-    k, l > 1, zero on the first point. Returns (G, k, 3m, 3m) inverse Cholesky factors (None
-    without jitter) and the log det."""
+    ({E} is the pose at the first point), so every other point carries them; the reflectors of one
+    motion share them. The noise covariance of a motion's 3km coordinates (in units of their w) is
+    I + rho^2 D, D_(jk)(j'l) = A_jk A_j'l^T (1 + [k = l]) / (w_j w_j') for k, l > 1, zero on the first
+    point. Returns (G, 3km, 3km) inverse Cholesky factors (None without jitter) and the log det."""
     nj = g.held.shape[-1]
     if rho <= 0.0 or nj == 0:
         return None, 0.0
     gsz, k, m = g.pts.shape[:3]
-    a = g.held.copy()
+    a = g.held / g.w[:, :, None, None, None]
     a[:, :, 0] = 0.0
-    b = np.swapaxes(a, 3, 4)  # (G, k, m, J, 3)
-    flat = a.reshape(gsz, k, 3 * m, nj)
-    d = flat @ np.swapaxes(flat, 2, 3)  # the first point's share, common to the others
-    own = a @ b  # (G, k, m, 3, 3)
-    for i in range(1, m):
-        d[:, :, 3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += own[:, :, i]
-    r2 = (rho / g.w) ** 2  # (G, k)
-    cov = np.eye(3 * m) + r2[..., None, None] * d
+    flat = a.reshape(gsz, 3 * k * m, nj)
+    d = flat @ np.swapaxes(flat, 1, 2)  # the first point's share, common to the others
+    for i in range(1, m):  # each point's own share, common to the reflectors of its motion
+        ai = a[:, :, i].reshape(gsz, 3 * k, nj)
+        own = ai @ np.swapaxes(ai, 1, 2)
+        rows = (np.arange(k)[:, None] * 3 * m + 3 * i + np.arange(3)[None]).ravel()
+        d[:, rows[:, None], rows[None, :]] += own
+    cov = np.eye(3 * k * m) + rho * rho * d
     chol = np.linalg.cholesky(cov)
     logdet = 2.0 * float(np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum())
     return np.linalg.inv(chol), logdet
@@ -223,7 +230,7 @@ def _jitter_whitener(g: _Group, rho: float) -> tuple[Array | None, float]:
 def _linearise(g: _Group, basis: Array | None, coeffs: Array, white: Array | None = None):
     """Whitened residuals (G, 3km), Jacobians in the local unknowns (G, 3km, 7k + m - 1) and in the map.
 
-    ``white``: (G, k, 3m, 3m) point-noise whitening of :func:`_jitter_whitener` (None: independent points)."""
+    ``white``: (G, 3km, 3km) point-noise whitening of :func:`_jitter_whitener` (None: independent points)."""
     ang = g.dq + g.d_full()
     if basis is not None:
         e = basis @ coeffs  # (G, m)
@@ -248,14 +255,14 @@ def _linearise(g: _Group, basis: Array | None, coeffs: Array, white: Array | Non
         jac[:, :, i, :, 7 * k + i - 1] = rt[:, :, i]
     jac /= w4[..., None]
     if white is not None:
-        res = (white @ res.reshape(gsz, k, 3 * m, 1)).reshape(res.shape)
-        jac = (white @ jac.reshape(gsz, k, 3 * m, nl)).reshape(jac.shape)
+        res = (white @ res.reshape(gsz, 3 * k * m, 1)).reshape(res.shape)
+        jac = (white @ jac.reshape(gsz, 3 * k * m, nl)).reshape(jac.shape)
     jc = None
     if basis is not None:
         db = basis - basis[:, :1]  # (G, m, 2H)
         jc = rt[..., None] * db[:, None, :, None, :] / w4[..., None]
         if white is not None:
-            jc = (white @ jc.reshape(gsz, k, 3 * m, -1)).reshape(jc.shape)
+            jc = (white @ jc.reshape(gsz, 3 * k * m, -1)).reshape(jc.shape)
         jc = jc.reshape(gsz, 3 * k * m, -1)
     return res.reshape(gsz, 3 * k * m), jac.reshape(gsz, 3 * k * m, nl), jc
 

@@ -13,9 +13,10 @@ from scipy.spatial.transform import Rotation
 
 import simdata
 from metrology.arcfit import fit_arcs
-from metrology.arcfit_joint import fit_free_angle, fit_joint_aware
+from metrology.arcfit_joint import fit_free_angle, fit_joint_aware, held_joint_directions
 from metrology.calibration import fit_sweeps
 from metrology.errors import InputError
+from metrology.robot import builtin_model
 from metrology.sweep import Sweep, SweepTolerances
 from service import formats
 
@@ -90,6 +91,100 @@ def test_reported_covariance_is_honest_on_realistic_joints(realistic):
         z.append(np.concatenate([dp, dw], 1) / np.sqrt(np.diagonal(fit.covariance, axis1=1, axis2=2)))
     std = np.concatenate(z).std(axis=0)
     assert np.all((std > 0.7) & (std < 1.3)), std
+
+
+def z_scores(fit, poses) -> np.ndarray:
+    dp = fit.position - poses[:, :3, 3]
+    dw = Rotation.from_matrix(fit.rotation @ np.swapaxes(poses[:, :3, :3], 1, 2)).as_rotvec()
+    return np.concatenate([dp, dw], 1) / np.sqrt(np.diagonal(fit.covariance, axis1=1, axis2=2))
+
+
+def held_of(full) -> list[np.ndarray]:
+    """The held joints' directions from the nominal HA-06 at the read-back joints (not the truth)."""
+    return held_joint_directions(builtin_model("ha06"), [np.radians(s.read_deg) for s in full], [s.xyz for s in full])
+
+
+def test_held_joint_directions_match_the_true_arm():
+    """The nominal model, placed in {S} by the points, gives each point's displacement per radian of
+    each held joint as the perturbed (true) arm does: central differences of the generator's FK."""
+    rng = np.random.default_rng(3)
+    robot = simdata.perturbed(simdata.ha06(), rng)
+    joints, points, truth = [], [], []
+    h = 1e-4
+    for c in simdata.configurations(rng, 12):
+        q, xyz = simdata.sweep_points(robot, c, rng, sigma_mm=0.0)
+        t = np.zeros((len(q), 3, 5))
+        for k in range(len(q)):
+            for i in range(5):
+                up, down = q[k].copy(), q[k].copy()
+                up[i] += h
+                down[i] -= h
+                t[k, :, i] = (robot.fk(up)[:3, 3] - robot.fk(down)[:3, 3]) / math.radians(2 * h)
+        joints.append(np.radians(q))
+        points.append(xyz)
+        truth.append(t)
+    dirs = held_joint_directions(builtin_model("ha06"), joints, points)
+    assert [d.shape for d in dirs] == [(6, 3, 5)] * 12
+    worst = max(float(np.abs(d - t).max() / np.abs(t).max()) for d, t in zip(dirs, truth, strict=True))
+    assert worst < 0.02, worst  # about 0.5 %: the model's millimetre and 0.1 deg errors
+
+
+def test_the_held_joints_noise_covariance_is_that_of_their_errors():
+    """The noise model of the held joints' term, against Monte Carlo: two reflectors on one motion,
+    each point displaced by A_jk (u_k - u_1) with u ~ N(0, rho^2) per joint, plus unit noise."""
+    from metrology.arcfit_joint import _groups, _jitter_whitener
+
+    rng = np.random.default_rng(8)
+    m, nj, rho = 6, 5, 0.02
+    pts, ang, held = [], [], []
+    for radius in (150.0, 90.0):
+        _, a_deg, p = simdata.circle_sweep(rng, radius, sigma_mm=0.0)
+        pts.append(p)
+        ang.append(np.radians(a_deg - a_deg[0]))
+        held.append(rng.normal(0.0, 40.0, (m, 3, nj)))
+    ang[1] = ang[0]
+    (g,) = _groups(pts, ang, np.ones(2), ["one", "one"], held)
+    white, logdet = _jitter_whitener(g, rho)
+    lower = np.linalg.inv(white[0])
+    model = lower @ lower.T
+    u = rng.normal(0.0, rho, (200_000, m, nj))
+    du = u - u[:, :1]
+    disp = np.stack([np.einsum("kcj,nkj->nkc", h, du) for h in held], axis=1)  # (N, reflector, m, 3)
+    sample = disp.reshape(len(u), -1)
+    empirical = np.cov(sample, rowvar=False) + np.eye(sample.shape[1])
+    assert np.abs(model - empirical).max() < 0.03 * np.abs(model).max()
+    assert logdet == pytest.approx(np.linalg.slogdet(model)[1])
+
+
+def test_held_joints_jitter_is_estimated_and_the_covariance_follows(realistic):
+    """With the held joints' directions, their non-repeatable error (the generator's 0.0005 deg of
+    noise and 0.0005 deg of following error on joints 1-5) is found from the data, and the position
+    covariance is no longer inflated by it: the isotropic noise model takes that jitter for noise
+    of every point, though the truth ({E} at the first point) carries the first point's."""
+    z_held, z_plain = [], []
+    for read, _, pts, poses, joints, full in realistic:
+        held = fit_joint_aware(list(pts), list(read), held=held_of(full))
+        plain = fit_joint_aware(list(pts), list(read))
+        truth = math.hypot(joints.noise_deg, joints.following_deg)
+        assert 0.7 * truth < math.degrees(held.model.jitter) < 1.4 * truth
+        assert held.model.sigma < plain.model.sigma  # the jitter is no longer counted as point noise
+        assert held.model.to_dict()["held_joint_jitter_deg"] == pytest.approx(math.degrees(held.model.jitter))
+        z_held.append(z_scores(held, poses))
+        z_plain.append(z_scores(plain, poses))
+    std_held, std_plain = np.concatenate(z_held).std(axis=0), np.concatenate(z_plain).std(axis=0)
+    # Shortened version of bench/pose_real_joints.py (0.9-1.1 over 20 seeds there).
+    assert np.all((std_held > 0.8) & (std_held < 1.25)), std_held
+    assert np.mean(std_held[:3] ** 2) > np.mean(std_plain[:3] ** 2), (std_held, std_plain)
+
+
+def test_ideal_joints_with_the_held_joints_term_stay_the_known_angle_fit():
+    read, _, pts, poses, _, full = robot_sweeps(3, 40, scale=0.0)
+    joint = fit_joint_aware(list(pts), list(read), held=held_of(full))
+    ml = fit_arcs(pts, read)
+    assert math.degrees(joint.model.jitter) < 0.0003  # against 0.0007 deg on the realistic arm
+    assert np.abs(joint.position - ml.position).max() < 0.5 * 0.012
+    cov_ratio = np.diagonal(joint.covariance, axis1=1, axis2=2) / np.diagonal(ml.covariance, axis1=1, axis2=2)
+    assert 0.7 < np.median(cov_ratio) < 1.5
 
 
 def test_ideal_joints_give_the_known_angle_fit():
