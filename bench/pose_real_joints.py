@@ -7,7 +7,9 @@ configurations (6 x 20 deg sweeps). The truth of each sweep is the generator's {
 joints' true angles of its first point. Fitted with:
 
 - ``true angles``: the known-angle ML fit given the true last-joint angles (the baseline);
-- ``joint``: the default, from the read-back angles of all the sweeps together;
+- ``joint``: the default joint-aware fit, from the read-back angles of all the sweeps together, given
+  the held joints' directions (see below);
+- ``joint w/o held``: the same without them (what ``fit_sweeps`` runs, which has no robot model);
 - ``ml``: the known-angle fit of the read-back angles;
 - ``paper``: the seed paper's estimator;
 - ``free``: the free-angle circle fit.
@@ -23,12 +25,17 @@ radian of the joints held still, from the nominal HA-06 at the read-back joints
 Last, the same cell with ideal joints: the joint fit against the known-angle fit (at the bound
 there), goal <= 1.1 in position and spin.
 
-    python bench/pose_real_joints.py [--seeds 20] [--sweeps 112] [--check]
+With ``--jitter-models N`` it also fits N seeds of the cell with the held joints' non-repeatable
+errors drawn otherwise than the generator draws them (per joint, ``JITTER_MODELS``), with and
+without the held joints' term, and prints the z-score std of each (no goal: a robustness study).
+
+    python bench/pose_real_joints.py [--seeds 20] [--sweeps 112] [--jitter-models 5] [--check]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -42,8 +49,55 @@ from metrology.arcfit import fit_arcs
 from metrology.arcfit_joint import fit_free_angle, fit_joint_aware, held_joint_directions
 from metrology.robot import builtin_model
 
-METHODS = ("true angles", "joint", "ml", "paper", "free")
+METHODS = ("true angles", "joint", "joint w/o held", "ml", "paper", "free")
 NOMINAL = builtin_model("ha06")
+JITTER_DEG = 0.0007  # per joint, std, where the generator draws 0.0005 of noise and 0.0005 of following error
+JITTER_MODELS = {  # per-joint multiples of JITTER_DEG on joints 1-5
+    "joints 1-3 x3": (3, 3, 3, 1, 1),
+    "wrist x3": (1, 1, 1, 3, 3),
+    "all x3": (3, 3, 3, 3, 3),
+    "joint 1 only": (1, 0, 0, 0, 0),
+    "none": (0, 0, 0, 0, 0),
+}
+
+
+def jitter_data(seed: int, count: int, scales) -> tuple:
+    """The cell of :func:`seed_data` (unidirectional) with the generator's held-joint jitter off and
+    jitter of ``scales`` x JITTER_DEG on joints 1-5 instead, remeasured with the generator's noise."""
+    rng = np.random.default_rng(1000 + seed)
+    robot = simdata.perturbed(simdata.ha06(), rng)
+    joints = dataclasses.replace(simdata.realistic_joints(rng), noise_deg=0.0, following_deg=0.0)
+    sd = JITTER_DEG * np.asarray(scales, dtype=float)
+    read, pts, poses, full = [], [], [], []
+    for c in simdata.configurations(rng, count):
+        s = simdata.real_sweep(robot, c, rng, joints)
+        true = s.true_deg.copy()
+        true[:, :5] += rng.normal(0.0, 1.0, (len(true), 5)) * sd
+        xyz = np.array([robot.fk(q)[:3, 3] for q in true])
+        pts.append(xyz + rng.normal(0.0, simdata.tracker_sigma(xyz)[:, None], xyz.shape))
+        read.append(np.radians(s.read_deg[:, -1]))
+        poses.append(robot.fk(true[0]))
+        full.append(np.radians(s.read_deg))
+    return np.array(read), np.array(pts), np.array(poses), full
+
+
+def jitter_study(seeds: int, count: int) -> None:
+    print(f"\nheld joints' jitter drawn otherwise ({seeds} seeds x {count} sweeps, unidirectional; z-score std x..rz)")
+    for name, scales in JITTER_MODELS.items():
+        z_held, z_plain = [], []
+        for seed in range(seeds):
+            read, pts, poses, full = jitter_data(seed, count, scales)
+            held = fit_joint_aware(list(pts), list(read), held=held_joint_directions(NOMINAL, full, list(pts)))
+            plain = fit_joint_aware(list(pts), list(read))
+            z_held.append(z_scores(poses, held.position, held.rotation, held.covariance))
+            z_plain.append(z_scores(poses, plain.position, plain.rotation, plain.covariance))
+        zh, zp = np.concatenate(z_held).std(axis=0), np.concatenate(z_plain).std(axis=0)
+        print(
+            f"{name:14} with the term: "
+            + ", ".join(f"{v:.3f}" for v in zh)
+            + "; without: "
+            + ", ".join(f"{v:.3f}" for v in zp)
+        )
 
 
 def seed_data(seed: int, count: int, unidirectional: bool, scale: float = 1.0):
@@ -82,7 +136,7 @@ def z_scores(poses: np.ndarray, position: np.ndarray, rotation: np.ndarray, cov:
 
 def run(seeds: int, count: int, unidirectional: bool, scale: float = 1.0) -> dict:
     out: dict = {k: {"dp": [], "dw": []} for k in METHODS}
-    z, resid, t_joint = [], {"joint": [], "free": []}, []
+    z, z_plain, resid, t_joint, jitter = [], [], {"joint": [], "free": []}, [], []
     for seed in range(seeds):
         read, true, pts, poses, full = seed_data(seed, count, unidirectional, scale)
         t0 = time.perf_counter()
@@ -90,10 +144,13 @@ def run(seeds: int, count: int, unidirectional: bool, scale: float = 1.0) -> dic
         held = held_joint_directions(NOMINAL, list(full), list(pts))
         joint = fit_joint_aware(list(pts), list(read), held=held)
         t_joint.append(time.perf_counter() - t0)
+        jitter.append(np.degrees(joint.model.jitter))
         free = fit_free_angle(list(pts), list(read))
+        plain = fit_joint_aware(list(pts), list(read))
         fits = {
             "true angles": fit_arcs(pts, true, "ml"),
             "joint": joint,
+            "joint w/o held": plain,
             "ml": fit_arcs(pts, read, "ml"),
             "paper": fit_arcs(pts, read, "paper"),
             "free": free,
@@ -103,6 +160,7 @@ def run(seeds: int, count: int, unidirectional: bool, scale: float = 1.0) -> dic
             out[k]["dp"].append(dp)
             out[k]["dw"].append(dw)
         z.append(z_scores(poses, joint.position, joint.rotation, joint.covariance))
+        z_plain.append(z_scores(poses, plain.position, plain.rotation, plain.covariance))
         resid["joint"].append(joint.ssr)
         resid["free"].append(free.ssr)
     res = {}
@@ -110,12 +168,14 @@ def run(seeds: int, count: int, unidirectional: bool, scale: float = 1.0) -> dic
         dp, dw = np.concatenate(v["dp"]), np.concatenate(v["dw"])
         res[k] = {"pos": float(np.sqrt(np.mean(np.sum(dp**2, 1)))), "spin": float(np.sqrt(np.mean(dw[:, 2] ** 2)))}
     res["z"] = np.concatenate(z)
+    res["z_plain"] = np.concatenate(z_plain)
     m = pts.shape[1]
     res["resid_ratio"] = float(
         np.sqrt(np.concatenate(resid["joint"]).sum() / np.concatenate(resid["free"]).sum())
     )  # same points, same count: RMS ratio
     res["points"] = m
     res["time"] = float(np.median(t_joint))
+    res["jitter"] = (min(jitter), max(jitter))
     return res
 
 
@@ -123,6 +183,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--sweeps", type=int, default=112, help="sweeps per seed, fitted together")
+    ap.add_argument("--jitter-models", type=int, default=0, help="seeds of the robustness study (0: skip it)")
     ap.add_argument("--check", action="store_true", help="exit 1 if a goal is missed")
     args = ap.parse_args(argv)
     goals = Goals()
@@ -144,6 +205,10 @@ def main(argv: list[str]) -> int:
         j, p = res["joint"], res["paper"]
         zs = res["z"].std(axis=0)
         print("z-score std per component (x, y, z, rx, ry, rz of {S}): " + ", ".join(f"{v:.3f}" for v in zs))
+        zp = res["z_plain"].std(axis=0)
+        print("  the same, joint w/o held (no held-joint term): " + ", ".join(f"{v:.3f}" for v in zp))
+        lo, hi = res["jitter"]
+        print(f"held joints' jitter found: {lo:.5f}-{hi:.5f} deg over the seeds")
         print(
             f"residual RMS joint / free-angle (same points): {res['resid_ratio']:.3f} "
             f"(a known-angle model's extra dof alone: {np.sqrt((3 * 6 - 7) / (2 * 6 - 6)):.3f})"
@@ -165,7 +230,7 @@ def main(argv: list[str]) -> int:
     base = res["true angles"]
     print(f"\nideal joints: {args.seeds} seeds x {args.sweeps} sweeps, same cell (the known-angle fit is at the bound)")
     print(f"{'':14}{'position um':>13}{'x true':>8}{'spin mdeg':>11}{'x true':>8}")
-    for k in ("true angles", "joint"):
+    for k in ("true angles", "joint", "joint w/o held"):
         r = res[k]
         print(
             f"{k:14}{r['pos'] * 1e3:13.2f}{r['pos'] / base['pos']:8.3f}"
@@ -173,9 +238,13 @@ def main(argv: list[str]) -> int:
         )
     zs = res["z"].std(axis=0)
     print("z-score std per component (x, y, z, rx, ry, rz of {S}): " + ", ".join(f"{v:.3f}" for v in zs))
+    lo, hi = res["jitter"]
+    print(f"held joints' jitter found: {lo:.5f}-{hi:.5f} deg over the seeds")
     r_pos, r_spin = res["joint"]["pos"] / base["pos"], res["joint"]["spin"] / base["spin"]
     print(goals.check("ideal joints: joint / known-angle, position RMS", r_pos, "<= 1.1", r_pos <= 1.1))
     print(goals.check("ideal joints: joint / known-angle, spin RMS", r_spin, "<= 1.1", r_spin <= 1.1))
+    if args.jitter_models:
+        jitter_study(args.jitter_models, args.sweeps)
     return goals.finish(argv)
 
 
