@@ -24,11 +24,12 @@ side of the backlash. The model of sweep b, point k (mm, rad)::
 Everything is decided from the data: ``tau``, ``tau_first`` (``rho``, and ``sigma``) maximise the
 restricted (Laplace) likelihood (``rho`` is told from ``sigma`` by its directions, which differ
 from point to point and from sweep to sweep); the map's order is the one that best predicts
-held-out sweeps (k-fold cross-validation over sweeps, scored by their marginal likelihood). With ideal joints
-this finds tau ~ 0 and no map, which is the known-angle maximum-likelihood fit (at the
-Cramér-Rao bound); with unexplained angle errors large, the points' angles become free (a
-free-angle circle fit). The pose covariance is the inverse Hessian of the model it used,
-marginal over the radius, the angle errors and the map.
+held-out sweeps (k-fold cross-validation over sweeps, scored by their marginal likelihood). With
+ideal joints this finds tau ~ 0 (rho ~ 0) and no map, which is the known-angle maximum-likelihood
+fit (at the Cramér-Rao bound); with unexplained angle errors large, the points' angles become free
+(a free-angle circle fit). The pose covariance is the inverse Hessian of the model it used,
+marginal over the radius, the angle errors and the map, under its noise model (with the held
+joints' term, the whitened one).
 """
 
 from __future__ import annotations
@@ -289,8 +290,8 @@ def _solve(
     iters: int = MAX_ITERS,
 ) -> _State:
     """Gauss-Newton over every motion's (P, rotation, r per reflector; d) and the shared map;
-    updates ``groups``. ``rho``: the held joints' jitter spread (mm, or in units of the noise when
-    pooled), see :func:`_jitter_whitener`."""
+    updates ``groups``. ``rho``: the held joints' jitter spread (rad, or rad per unit of the noise
+    when pooled), see :func:`_jitter_whitener`."""
     nc = 2 * len(harmonics)
     bases = [harmonic_basis(g.q, harmonics) if nc else None for g in groups]
     whites = [_jitter_whitener(g, rho) for g in groups]
@@ -372,7 +373,7 @@ def _select_spreads(
     scale: float,
     near: tuple[float, float, float] | None = None,
 ) -> tuple[float, float, float, _State]:
-    """tau and tau_first (rad) and the held joints' jitter rho (mm; all in units of the noise when
+    """tau and tau_first and the held joints' jitter rho (rad; all per unit of the noise when
     pooled) maximising the restricted likelihood, by alternating 1-D searches over the whole range,
     or within a factor e^2 of the three ``near`` (earlier estimates)."""
     nc = 2 * len(harmonics)
