@@ -182,6 +182,7 @@ class FitModel(BaseModel):
     first_point_spread_deg: float
     last_joint_map: LastJointMap
     pooled_sigma_mm: float | None = None
+    held_joint_jitter_deg: float | None = None  # the held joints' non-repeatable error (deg), when modelled
 
 
 class PosesDoc(BaseModel):
