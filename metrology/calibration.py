@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from metrology.arcfit import fit_arcs
-from metrology.arcfit_joint import AngleModel, fit_free_angle, fit_joint_aware
+from metrology.arcfit_joint import AngleModel, fit_free_angle, fit_joint_aware, held_joint_directions
 from metrology.compliance import DEFAULT_JOINTS, ComplianceTerms
 from metrology.errors import InputError
 from metrology.frames import Array, transform
@@ -69,6 +69,7 @@ def fit_sweeps(
     sigma: float | None = None,
     tolerances: SweepTolerances | None = None,
     where: str = "sweeps",
+    model: RobotModel | None = None,
 ) -> PoseFits:
     """Check every sweep, then fit it. Raises :class:`InputError` naming the first bad one.
 
@@ -76,6 +77,9 @@ def fit_sweeps(
     estimates the last joint's angle errors from all the sweeps together; ``"ml"`` the known-angle
     maximum-likelihood fit (read-back angles exact); ``"free"`` the free-angle circle fit;
     ``"paper"`` the seed paper's estimator. The checks always use the known-angle fit.
+    ``model``: the nominal model of the robot that measured the sweeps; given it, the joint fit
+    also models the held joints' non-repeatable errors (their directions from the model, one
+    spread estimated from the data), which makes the poses' covariance honest on real joints.
     """
     if method not in FIT_METHODS:
         raise ValueError(f"unknown arc-fit method {method!r}; expected one of {FIT_METHODS}")
@@ -113,9 +117,19 @@ def fit_sweeps(
         ang_l = [s.joints[:, -1] for s in sweeps]
         # Sweeps with identical read-back joints are one motion seen by several reflectors.
         motions = [s.joints.tobytes() for s in sweeps]
-        jf = (
-            fit_joint_aware(pts_l, ang_l, sigma, motions=motions) if method == "joint" else fit_free_angle(pts_l, ang_l)
-        )
+        if method == "joint":
+            held = None
+            if model is not None:
+                for i, s in enumerate(sweeps):
+                    if s.joints.shape[1] != model.n_joints:
+                        raise InputError(
+                            f"{label[i]}.points[0].joints_deg",
+                            f"has {s.joints.shape[1]} joints; robot {model.name!r} has {model.n_joints}",
+                        )
+                held = held_joint_directions(model, [s.joints for s in sweeps], pts_l)
+            jf = fit_joint_aware(pts_l, ang_l, sigma, motions=motions, held=held)
+        else:
+            jf = fit_free_angle(pts_l, ang_l)
         angle_model = jf.model if method == "joint" else None
         noise = jf.model.sigma
         for i in range(n):
@@ -324,6 +338,8 @@ def calibrate(
     if fitted is not None:
         fits, vfits = fitted
     else:
+        # Without the model: the points' identification takes the pooled noise as each point's sigma,
+        # and its point model has no term for the held joints' jitter, so that noise must include it.
         fits = fit_sweeps(sweeps, fit_method, sigma, tolerances)
         vfits = fit_sweeps(validation, fit_method, sigma, tolerances, "validation") if validation else None
     s = fits.pooled_sigma() if sigma is None else sigma

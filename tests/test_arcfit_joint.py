@@ -208,6 +208,16 @@ def test_free_angle_fit_ignores_wrong_angles():
     assert fit_arcs(pts, wrong).rms[0] > 1.0  # the known-angle fit cannot follow them
 
 
+def test_fit_sweeps_given_a_robot_of_another_joint_count_names_the_sweep():
+    _, _, _, _, _, full = robot_sweeps(5, 8)
+    sweeps = [Sweep(f"S{i}", np.radians(s.read_deg)[:, 1:], s.xyz) for i, s in enumerate(full)]  # 5 joints
+    with pytest.raises(
+        InputError, match=r"sweeps\[0\] \(S0\).points\[0\].joints_deg: has 5 joints; robot 'ha06' has 6"
+    ):
+        fit_sweeps(sweeps, model=builtin_model("ha06"))
+    assert fit_sweeps(sweeps).angle_model is not None  # without the model: the fit as before
+
+
 def test_fit_sweeps_default_is_joint_and_poses_document_says_so():
     read, _, pts, _, _, full = robot_sweeps(5, 24)
     sweeps = [Sweep(f"S{i}", np.radians(s.read_deg), s.xyz) for i, s in enumerate(full)]

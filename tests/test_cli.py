@@ -271,3 +271,23 @@ def test_calibrate_needs_eight_sweeps_and_copes_with_few(tmp_path, capsys, docs)
     code, out, err = _run(capsys, "calibrate", str(_write(tmp_path / "eight.json", eight)), "--robot", "ha06")
     assert code == 0, err
     assert "-> geometric" in out
+
+
+def test_fit_models_the_held_joints_of_a_robot_it_knows(tmp_path, capsys, truth):
+    rng = np.random.default_rng(21)
+    doc = simdata.sweeps_document(
+        truth, simdata.configurations(rng, 30), rng, joints=simdata.realistic_joints(rng), sigma_mm_per_m=0.0025
+    )
+    assert doc["robot"] == "ha06"
+    named = _write(tmp_path / "named.json", doc)
+    anon = _write(tmp_path / "anon.json", {**doc, "robot": None})
+    jitter = {}
+    for path, extra in ((named, ()), (anon, ()), (anon, ("--robot", "ha06"))):
+        out = tmp_path / "poses.json"
+        code, _, err = _run(capsys, "fit", str(path), "-o", str(out), *extra)
+        assert code == 0, err
+        jitter[(path.name, extra)] = json.loads(out.read_text())["fit"]["held_joint_jitter_deg"]
+    # a robot it knows: the term is fitted (realistic joints jitter by about 0.0005 deg); none: not used
+    assert 1e-4 < jitter[("named.json", ())] < 5e-3
+    assert jitter[("anon.json", ())] == 0.0
+    assert jitter[("anon.json", ("--robot", "ha06"))] == jitter[("named.json", ())]

@@ -50,8 +50,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from metrology.calibration import fit_sweeps
     from service import formats
 
-    _, sweeps = _sweeps(args.sweeps)
-    fits = _in_file(args.sweeps, fit_sweeps, sweeps, args.method, args.sigma)
+    robot, sweeps = _sweeps(args.sweeps)
+    model = formats.robot_from_arg(args.robot) if args.robot else formats.fit_model(robot)
+    fits = _in_file(args.sweeps, fit_sweeps, sweeps, args.method, args.sigma, None, "sweeps", model)
     for warning in fits.warnings:
         print(f"warning: {args.sweeps}: {warning}", file=sys.stderr)
     _emit(formats.poses_to_dict(fits, args.sigma), args.output)
@@ -244,6 +245,11 @@ def register_files(sub: argparse._SubParsersAction) -> None:
         "ml (known angles: read-back angles exact), free (free-angle circle), paper (the seed paper's)",
     )
     f.add_argument("--sigma", type=float, help="point noise per axis in mm (default: from residuals)")
+    f.add_argument(
+        "--robot",
+        help="built-in robot name or arcpose.robot/1 file (default: the sweeps file's robot, if built in): "
+        "the joint fit then also models the held joints' non-repeatable errors",
+    )
     f.set_defaults(func=cmd_fit)
 
     c = sub.add_parser("calibrate", help="identify a robot's kinematic parameters from sweeps")
