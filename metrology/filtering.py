@@ -125,12 +125,15 @@ def _near_sequence(
     prev: Array | None = None,
     resets: Array | None = None,
     anyway: bool = False,
+    until: Array | None = None,
 ) -> tuple[Array, Array]:
     """Follow the program: of the solutions (N, K, n) of each target, the one nearest the joints before it
     (within the limits). ``prev`` (N, n): those joints when known (verification; ``anyway``: where none is
     within the limits, the nearest anyway, as without ``prev``); else the previous choice (``start`` first),
     or ``resets[k]`` where a joint move put the robot there (finite rows). Returns the choices (N, n) and how
-    much farther the next nearest solution lies (N,) rad (inf: none)."""
+    much farther the next nearest solution lies (N,) rad (inf: none). ``until`` (N, n), without ``prev``: the
+    choices of an earlier follow of the same solutions; the follow stops at the first row whose choice equals
+    it (the rows after it would follow as before), and only the rows before it are returned."""
     n_t = len(sols)
     out = np.full((n_t, sols.shape[2]), np.nan)
     margin = np.full(n_t, np.inf)
@@ -168,6 +171,8 @@ def _near_sequence(
         pick = w[int(np.argmin(dd))]
         two = np.partition(dd, 1)[:2] if len(dd) > 1 else np.array([dd[0], np.inf])
         margin[k] = two[1] - two[0] if np.isfinite(two[1]) else np.inf
+        if until is not None and np.array_equal(pick, until[k]):
+            return out[:k], margin[:k]
         out[k] = pick
         q = pick
     return out, margin
@@ -184,12 +189,14 @@ def _near_check(
     prev: Array,
     anyway: bool = False,
     starts: Array | None = None,
+    keep: bool = False,
 ) -> Array:
     """The controller's near-mode solutions (N, n) rad of targets whose preceding joints ``prev`` (N, n) are
     known, cheaply: the nearest of the closed-form starts (``starts``, else computed), refined once. Where that
     refinement fails, or another start lies almost as near (within ``AMBIGUOUS`` times the chosen start's
     error, ~0 for a model the closed form is exact for), the nearest of every refined solution, as
-    :func:`_near_sequence` gives it (``anyway``: passed on)."""
+    :func:`_near_sequence` gives it (``anyway``: passed on). ``keep``: those rows of ``starts`` are replaced
+    by the refined solutions in place (a later follow of the same targets then sees them)."""
     cand = solver.starts(targets) if starts is None else starts
     pick, margin = _near_sequence(model, cand, start, prev, anyway=anyway)
     sol = solver.refine(targets, pick, pick)
@@ -198,7 +205,10 @@ def _near_check(
     bad = np.isfinite(pick).all(axis=1) & (~np.isfinite(err) | (margin <= AMBIGUOUS * err + 1e-9))
     if bad.any():
         rows = np.flatnonzero(bad)
-        q[rows] = _near_sequence(model, solver.solutions(targets[rows]), start, prev[rows], anyway=anyway)[0]
+        every = solver.solutions(targets[rows])
+        q[rows] = _near_sequence(model, every, start, prev[rows], anyway=anyway)[0]
+        if keep and starts is not None:
+            starts[rows] = every
     return q
 
 
@@ -224,34 +234,55 @@ def _near_program(
     :func:`_near_sequence` of every refined solution gives (``anyway``: the nearest also beyond the limits,
     for the limit check to name), without refining all of them. The order is followed on the closed-form
     starts and the choices refined; :func:`_near_check` then checks every choice from the refined one before
-    it. The first one it changes is taken (exact: the ones before it are checked), the rest followed again from
-    there; after ``fixes`` such changes, every solution of the rest is refined."""
+    it. The first one it changes is taken (exact: the ones before it are checked) and the order followed again
+    from there, on the starts, only until it meets the earlier follow (each choice depends on the one before
+    alone, so from there on nothing changes): those rows are refined and checked again, not the whole rest of
+    the program. After ``fixes`` such changes, every solution of the rest is refined."""
     cand = solver.starts(targets)
     n_t = len(targets)
     known = resets is not None and bool(np.isfinite(resets[1:]).all()) if n_t > 1 else True
     if known:  # a joint move before every target: each target's preceding joints are known
         prev = _stood_at(np.full(cand.shape[::2], np.nan), start, resets)
         return _near_check(model, solver, targets, start, prev, True, cand)
-    q = np.full(cand.shape[::2], np.nan)
-    k0 = 0  # rows before k0 are checked
-    here = np.asarray(start, dtype=float)  # where the robot stands before row k0
+    start = np.asarray(start, dtype=float)
+
+    def refined(rows: slice, picks: Array) -> Array:
+        sol = solver.refine(targets[rows], picks, picks)
+        return np.where(sol.converged[:, None], sol.q, np.nan)
+
+    def check(lo: int, hi: int, here: Array) -> Array:
+        part = None if resets is None else resets[lo:hi]
+        prev = _stood_at(q[lo:hi], here, part)
+        return _near_check(model, solver, targets[lo:hi], here, prev, True, cand[lo:hi], keep=True)
+
+    first = _near_sequence(model, cand, start, resets=resets)[0]  # the follow on the starts
+    q = refined(slice(0, n_t), first)
+    checked = check(0, n_t, start)
+    k0 = 0  # rows before k0 are checked and final
+    here = start  # where the robot stands before row k0
     for _ in range(fixes + 1):
-        part = None if resets is None else resets[k0:]
-        first = _near_sequence(model, cand[k0:], here, resets=part)[0]
-        sol = solver.refine(targets[k0:], first, first)
-        q[k0:] = np.where(sol.converged[:, None], sol.q, np.nan)
-        prev = _stood_at(q[k0:], here, part)
-        checked = _near_check(model, solver, targets[k0:], here, prev, True, cand[k0:])
-        same = (np.isnan(checked) == np.isnan(q[k0:])).all(axis=1)
-        same &= (np.nan_to_num(np.abs(checked - q[k0:])) < 1e-12).all(axis=1)
+        same = (np.isnan(checked[k0:]) == np.isnan(q[k0:])).all(axis=1)
+        same &= (np.nan_to_num(np.abs(checked[k0:] - q[k0:])) < 1e-12).all(axis=1)
         if same.all():
             return q
         k = k0 + int(np.argmin(same))
-        q[k] = checked[k - k0]
-        here = q[k] if np.isfinite(q[k]).all() else prev[k - k0]
+        # where the robot stands before row k (the checked rows before it, a joint move just before it)
+        before = _stood_at(q[k0 : k + 1], here, None if resets is None else resets[k0 : k + 1])[-1]
+        q[k] = checked[k]
+        here = q[k] if np.isfinite(q[k]).all() else before  # and after it
         k0 = k + 1
         if k0 == n_t:
             return q
+        # follow again from row k0 until the choices meet the earlier follow's
+        part = None if resets is None else resets[k0:]
+        new = _near_sequence(model, cand[k0:], here, resets=part, until=first[k0:])[0]
+        j = k0 + len(new)  # rows k0 .. j - 1 changed; from j on, the follow is as before
+        if j > k0:
+            first[k0:j] = new
+            q[k0:j] = refined(slice(k0, j), new)
+        # rows k0 .. j (row j: the joints before it changed) checked again from the new choices
+        hi = min(j + 1, n_t)
+        checked[k0:hi] = check(k0, hi, here)
     part = None if resets is None else resets[k0:]
     q[k0:] = _near_sequence(model, solver.solutions(targets[k0:]), here, resets=part, anyway=True)[0]
     return q

@@ -41,11 +41,32 @@ def _frames0(model: RobotModel) -> list[Array]:
     return out
 
 
+_GEOMETRY: dict[bytes, tuple[str | None, list[Array], list[Array]]] = {}
+
+
+def _geometry(model: RobotModel) -> tuple[str | None, list[Array], list[Array]]:
+    """The layout, the fixed transforms F_i (theta removed) and their products at q = 0 of a model's links,
+    cached per link table (a program's many small solves would otherwise build them again each call)."""
+    key = np.ascontiguousarray(model.links, dtype=float).tobytes()
+    got = _GEOMETRY.get(key)
+    if got is None:
+        f = [_fixed(row) for row in model.links]
+        fr0 = _frames0(model)
+        got = (_layout(model, fr0), f, fr0)
+        if len(_GEOMETRY) >= 64:
+            _GEOMETRY.clear()
+        _GEOMETRY[key] = got
+    return got
+
+
 def layout(model: RobotModel) -> str | None:
     """``"spherical"``, ``"ur"`` or None (see the module docstring)."""
+    return _geometry(model)[0] if model.n_joints == 6 else None
+
+
+def _layout(model: RobotModel, fr: list[Array]) -> str | None:
     if model.n_joints != 6:
         return None
-    fr = _frames0(model)
     z = [f[:3, 2] for f in fr]
     o = [f[:3, 3] for f in fr]
     if abs(z[1] @ z[2]) < PAR:
@@ -71,7 +92,7 @@ def starts(model: RobotModel, targets: Array) -> Array:
     kind = layout(model)
     if kind is None:
         raise ValueError(f"robot {model.name!r} has no closed-form layout")
-    f = [_fixed(row) for row in model.links]
+    _, f, fr0 = _geometry(model)
     t = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
     n_t = len(t)
     theta = model.links[:, 4]
@@ -86,7 +107,6 @@ def starts(model: RobotModel, targets: Array) -> Array:
     f1 = f[0]
     p1 = (o5 - f1[:3, 3]) @ f1[:3, :3]  # o5 in F_1 coordinates
     # offset of o5 along frame 1's y (after Rz(q1)): constant; read at q = 0
-    fr0 = _frames0(model)
     c = float((np.linalg.inv(fr0[0]) @ np.r_[fr0[4][:3, 3], 1.0])[1])
     rho = np.hypot(p1[:, 0], p1[:, 1])
     phi = _ang(p1)

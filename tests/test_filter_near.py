@@ -49,6 +49,36 @@ def test_near_program_chooses_what_every_refined_solution_gives(resets):
     np.testing.assert_allclose(fast, exact, atol=1e-9)
 
 
+@pytest.mark.parametrize("seed", [3, 5])
+def test_near_program_without_joint_moves_follows_long_programs_exactly(seed):
+    """Without a joint move between targets a changed choice is followed again only until it meets the earlier
+    follow (from there each choice would be the same): still the exact rule's choices on a 400-target program
+    whose checks change several choices (seed 5: five)."""
+    ctrl, rng = _factory_ur(seed)
+    chain, targets, _ = _program(ctrl, rng, 400)
+    start = np.radians([0.0, -90.0, 90.0, -90.0, -90.0, 0.0])
+    solver = ik.Solver(chain)
+    exact = filtering._near_sequence(ctrl, solver.solutions(targets), start)[0]
+    fast = filtering._near_program(ctrl, solver, targets, start, None)
+    np.testing.assert_allclose(fast, exact, atol=1e-9)
+
+
+def test_near_sequence_until_stops_where_the_follow_meets_an_earlier_one():
+    """``until``: the follow stops at the first row whose choice equals the earlier follow's, returning only the
+    rows before it; a follow that never meets it returns every row."""
+    ctrl, rng = _factory_ur()
+    chain, targets, _ = _program(ctrl, rng, 30)
+    cand = ik.Solver(chain).starts(targets)
+    start = np.zeros(6)
+    full = filtering._near_sequence(ctrl, cand, start)[0]
+    other = full.copy()
+    other[:5] += 0.5  # an earlier follow that differs on its first five rows only
+    part = filtering._near_sequence(ctrl, cand, start, until=other)[0]
+    assert len(part) == 5
+    np.testing.assert_array_equal(part, full[:5])
+    assert len(filtering._near_sequence(ctrl, cand, start, until=full + 0.5)[0]) == len(full)
+
+
 @pytest.mark.parametrize("approach", [True, False])
 def test_near_mode_filter_refines_about_one_solution_per_target(monkeypatch, approach):
     """The filter's Newton work in near mode: a few solves per target (the controller's choice of the
