@@ -7,8 +7,15 @@ and a reversed joint):
 
 - truth from the independent generator (tests/simdata.py): a perturbed robot (about 1 mm, 0.1 deg), the tracker
   2-3 m away, realistic joints (transmission error, backlash, noise; ``--ideal`` for ideal joints);
-- a calibration of 56 + 56 sweeps (6 x 20 deg, unidirectional approach) with ``model="joint-errors"``
-  (``geometric`` with ideal joints): the calibrated model;
+- a calibration (6 x 20 deg sweeps, unidirectional approach) with ``model="joint-errors"`` (``geometric`` with
+  ideal joints) and the encoders' noise (0.001 deg, a datasheet figure, as a job's ``joint_noise_deg``) weighed:
+  the calibrated model. Its configurations are chosen as the planner's joint-error design does
+  (``metrology.planning.spread``: each joint's angles spread evenly over its range, from 4,000 random ones within
+  the span; ``--design random`` for random ones): 56 for ha06 and arm6, 112 for the UR (``--configs``), whose
+  controller already applies a factory calibration, so that the filtered program must beat an unfiltered one off
+  by only 0.4-0.6 mm, and 56 configurations leave a prediction error of 0.02-0.03 mm on this arm (see
+  bench/README.md); 56 random validation sweeps. The calibration draws from a stream of its own: the truth, the
+  factory calibration and the targets are the same whatever its design;
 - targets: the true TCP poses at random joints within the calibrated workspace (the calibration configurations'
   span, +-80 deg, +-100 deg for the UR) and farther than 2.5 deg from singular, with their configuration
   branch, given in the controller's base frame as the cell knows it: the targets' frame measured in {S} by the
@@ -33,7 +40,7 @@ and the speed of filtering against the controller model's forward kinematics of 
 run (median of repeats).
 
     python bench/filter.py [--targets N] [--seed S] [--ideal] [--repeats K] [--robots ha06,ur10e,arm6]
-        [--no-approach] [--true-base] [--check]
+        [--no-approach] [--true-base] [--design spread|random] [--configs N] [--check]
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ import numpy as np
 from _common import Goals, median_time
 
 import simdata
-from metrology import ik
+from metrology import ik, planning
 from metrology.calibration import calibrate
 from metrology.filtering import controller_chain, filter_poses, frame_matrix, registered_frame
 from metrology.frames import log_so3
@@ -78,6 +85,13 @@ ARM6 = {
     },
 }
 
+
+# The calibration's design (see the module docstring): configurations per robot, the pool the planner's
+# spread design picks them from, and the encoders' noise the identification weighs (a datasheet figure, as
+# a job's ``joint_noise_deg``)
+CAL_CONFIGS = {"ur10e": 112}
+POOL = 4000
+ENCODER_NOISE_DEG = 0.001
 
 FRAMES = {
     "registered": "registered in {S} through the calibrated model (measured by the same tracker)",
@@ -114,7 +128,15 @@ def true_tcp(robot: simdata.Robot, q_deg: np.ndarray, flange: np.ndarray) -> np.
 
 
 def run(
-    name: str, n_targets: int, seed: int, ideal: bool, repeats: int, approach: bool = True, true_base: bool = False
+    name: str,
+    n_targets: int,
+    seed: int,
+    ideal: bool,
+    repeats: int,
+    approach: bool = True,
+    true_base: bool = False,
+    design: str = "spread",
+    n_cal: int | None = None,
 ) -> dict:
     rng = np.random.default_rng(seed)
     nom = nominal(name)
@@ -123,17 +145,33 @@ def run(
     span = 80.0 if name != "ur10e" else 100.0
     lim = np.degrees(nom.limits)
 
+    # the calibration's own stream: the factory calibration, the targets and the runs below draw from ``rng``
+    # alone, so they are the same whatever the calibration's design (count, spread or random)
+    rng_cal = np.random.default_rng([seed, 1])
+
     def configs(count: int) -> np.ndarray:
-        c = simdata.configurations(rng, count * 3, span_deg=span)
+        c = simdata.configurations(rng_cal, count * 3, span_deg=span)
         room = np.r_[np.full(5, 5.0), 105.0]  # the last joint sweeps 100 deg
         c = c[np.all((c > lim[:, 0] + 5) & (c < lim[:, 1] - room), axis=1)]
         return c[:count]
 
+    n_cal = n_cal or CAL_CONFIGS.get(name, 56)
     kw = {} if ideal else {"joints": joints, "sigma_mm_per_m": 0.0025}
     t0 = time.perf_counter()
-    cal_doc = simdata.sweeps_document(truth, configs(56), rng, name=name, prefix="C", sigma_mm=0.005, **kw)
-    val_doc = simdata.sweeps_document(truth, configs(56), rng, name=name, prefix="V", sigma_mm=0.005, **kw)
-    result = calibrate(nom, sweeps_of(cal_doc), sweeps_of(val_doc), model="geometric" if ideal else "joint-errors")
+    if design == "spread":  # the planner's design for joint-error maps, from a pool of random configurations
+        pool = configs(POOL)
+        cal_cfg = pool[planning.spread(np.radians(pool), n_cal, np.random.default_rng([seed, 8]))]
+    else:
+        cal_cfg = configs(n_cal)
+    cal_doc = simdata.sweeps_document(truth, cal_cfg, rng_cal, name=name, prefix="C", sigma_mm=0.005, **kw)
+    val_doc = simdata.sweeps_document(truth, configs(56), rng_cal, name=name, prefix="V", sigma_mm=0.005, **kw)
+    result = calibrate(
+        nom,
+        sweeps_of(cal_doc),
+        sweeps_of(val_doc),
+        model="geometric" if ideal else "joint-errors",
+        joint_sigma=0.0 if ideal else np.radians(ENCODER_NOISE_DEG),
+    )
     cal = result.after
     if cal.controller is None:
         cal = replace(cal, controller=nom.controller)
@@ -227,6 +265,15 @@ def run(
         # the calibrated model's own prediction at the commanded joints (its base in {S}, flange, TCP)
         cal_s = forward(replace(cal, tool=np.zeros(3)), q_f[ran]) @ frame_matrix(cal.controller.flange) @ TCP
         figs = {}
+        # the floor: what the truth's non-repeatable joint noise alone moves the TCP at those joints (no model can
+        # predict it; a draw of its own, the figures' stream untouched)
+        noisy = joints.true_angles(np.degrees(q_f[ran]), np.ones(q_f[ran].shape), np.random.default_rng([seed, 2]))
+        quiet = replace(joints, noise_deg=0.0)
+        still = quiet.true_angles(np.degrees(q_f[ran]), np.ones(q_f[ran].shape), np.random.default_rng(0))
+        floor = np.linalg.norm(
+            true_tcp(truth, noisy, flange_ctrl)[:, :3, 3] - true_tcp(truth, still, flange_ctrl)[:, :3, 3], axis=1
+        )
+        figs["floor"] = floor
         for sides in ("fixed", "random"):
             r_unf = reached(q_u[ran], sides)
             r_f = reached(q_f[ran], sides)
@@ -277,6 +324,8 @@ def run(
         "pred_inside": float(e_pred[~outside].mean()) if (~outside).any() else float("nan"),
         "pred_outside": float(e_pred[outside].mean()) if outside.any() else float("nan"),
         "span": span,
+        "design": design,
+        "n_cal": n_cal,
         "name": name,
         "n": len(flange_t),
         "good": int(good.sum()),
@@ -303,16 +352,31 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--robots", default="ha06,ur10e,arm6")
     ap.add_argument("--no-approach", action="store_true", help="UR: no approach move before each target")
     ap.add_argument("--true-base", action="store_true", help="goals on targets in the true controller base")
+    ap.add_argument(
+        "--design", choices=("spread", "random"), default="spread", help="calibration configurations (default spread)"
+    )
+    ap.add_argument("--configs", type=int, default=None, help="calibration configurations (default 56, ur10e 112)")
     ap.add_argument("--check", action="store_true")
     args = ap.parse_args(argv)
     goals = Goals()
     joints = "ideal" if args.ideal else "realistic"
     print(f"bench/filter.py: {args.targets} targets per robot, seed {args.seed}, {joints} joints")
     for name in args.robots.split(","):
-        r = run(name, args.targets, args.seed, args.ideal, args.repeats, not args.no_approach, args.true_base)
+        r = run(
+            name,
+            args.targets,
+            args.seed,
+            args.ideal,
+            args.repeats,
+            not args.no_approach,
+            args.true_base,
+            args.design,
+            args.configs,
+        )
         print(
             f"\n{name}: {r['n']} targets, {r['reached']} reached by the calibrated model, {r['kept']} kept, "
-            f"{r['good']} run; calibration ({r['model']}) {r['t_cal']:.1f} s, validation mean {r['val_after']:.4f} mm"
+            f"{r['good']} run; calibration ({r['model']}, {r['n_cal']} {r['design']} + 56 random configurations) "
+            f"{r['t_cal']:.1f} s, validation mean {r['val_after']:.4f} mm"
         )
         t = r["base_turn_deg"]
         print(
@@ -335,6 +399,12 @@ def main(argv: list[str]) -> int:
             print(f"    unfiltered  mean {eu.mean():8.4f} mm  max {eu.max():8.4f} mm")
             print(f"    filtered    mean {ef.mean():8.4f} mm  max {ef.max():8.4f} mm")
             print(f"    prediction  mean {ep.mean():8.4f} mm  max {ep.max():8.4f} mm  (calibrated model vs truth)")
+            fl = r["figures"]["floor"]
+            if sides == "fixed" and fl.mean() > 0:
+                print(
+                    f"    of it the joints' non-repeatable noise alone: mean {fl.mean():.4f} mm (unfiltered/that "
+                    f"{eu.mean() / fl.mean():.3g}: what no model can beat)"
+                )
             print(
                 f"    unfiltered/filtered {eu.mean() / ef.mean():.3g}, filtered/prediction {ef.mean() / ep.mean():.3g}"
                 f" (unfiltered/prediction {eu.mean() / ep.mean():.3g}: what unfiltered/filtered can reach at most)"

@@ -159,7 +159,9 @@ def run_job(
             with srv.client(timeout=60.0, headers={"Authorization": f"Bearer {TOKEN}"}) as c:
                 body = {
                     "robot": robot,
-                    "configurations": {"planned": {"count": args.configs, "seed": seed}},
+                    "configurations": {
+                        "planned": {"count": args.configs, "seed": seed, "index": args.index, "pool": args.pool}
+                    },
                     "validation": {"planned": {"count": args.validation, "seed": seed + 1}},
                     "settle_s": 0,
                     "speed_deg_s": args.speed,
@@ -223,6 +225,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--configs", type=int, default=56)
     ap.add_argument("--validation", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--index", default="O1", help="the planner's criterion for the calibration set (default O1)")
+    ap.add_argument("--pool", type=int, default=600, help="the planner's pool of candidates (default 600)")
     ap.add_argument("--rtf", type=float, default=10.0, help="simulated seconds per real second (default 10)")
     ap.add_argument("--speed", type=float, default=60.0, help="joint speed of the job, deg/s (default 60)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds a job may take (default 1800)")
