@@ -203,6 +203,7 @@ def _near_check(
     q = np.where(sol.converged[:, None], sol.q, np.nan)
     err = np.linalg.norm(np.nan_to_num(q - pick, nan=np.inf), axis=1)
     bad = np.isfinite(pick).all(axis=1) & (~np.isfinite(err) | (margin <= AMBIGUOUS * err + 1e-9))
+    bad |= np.isfinite(pick).all(axis=1) & _turn_ambiguous(model, cand, prev, pick, AMBIGUOUS * err + 1e-9)
     if bad.any():
         rows = np.flatnonzero(bad)
         every = solver.solutions(targets[rows])
@@ -210,6 +211,48 @@ def _near_check(
         if keep and starts is not None:
             starts[rows] = every
     return q
+
+
+def _turn_ambiguous(model: RobotModel, cand: Array, prev: Array, pick: Array, tol: Array) -> Array:
+    """(N,) rows whose choice the starts' errors (up to ``tol`` (N,) rad a joint) could change through a whole
+    turn: a joint of a start half a turn from the joints before (``prev``), where its refined angle may round to
+    the other turn, or within ``tol`` of a limit, where it may be shifted by a turn, or not. A row is ambiguous
+    when the choice ``pick`` has such a joint, or when another start with one could then come within ``tol``
+    of it (nearer than the choice, or almost)."""
+    lo = model.limits[:, 0] - 1e-6
+    hi = model.limits[:, 1] + 1e-6
+    two_pi = 2 * math.pi
+    t = tol[:, None, None]
+    p = prev[:, None]
+    w0 = cand + two_pi * np.round((p - cand) / two_pi)  # (N, K, n): each joint's turn nearest prev
+    other = w0 - two_pi * np.sign(w0 - p)  # the turn on the other side of prev
+    # the values a joint may take once refined: its turn, the other one near half a turn; each shifted by a
+    # turn when beyond a limit, both when within tol of it
+    turns = [w0, np.where(np.abs(w0 - p) > math.pi - t, other, np.nan)]
+    vals = []
+    for v in turns:
+        vals += [v, np.where(v > hi - t, v - two_pi, np.nan), np.where(v < lo + t, v + two_pi, np.nan)]
+    reach = []
+    for v in vals:
+        ok = (v >= lo - t) & (v <= hi + t)
+        reach.append(np.where(ok, v, np.nan))
+    det = np.where(w0 > hi, w0 - two_pi, np.where(w0 < lo, w0 + two_pi, w0))  # what the follow took
+    with np.errstate(invalid="ignore"):
+        count = sum(((np.abs(v - det) > 1e-9) & np.isfinite(v)).astype(int) for v in reach)  # other values
+        lower = np.fmin.reduce([np.abs(v - p) for v in reach])  # nearest value's distance, per joint
+        lower = np.sqrt(np.sum(np.maximum(lower - t, 0.0) ** 2, axis=2))  # (N, K)
+        d_det = np.linalg.norm(det - p, axis=2)
+    lower = np.where(np.isnan(lower), np.inf, lower)
+    d_det = np.where(np.isnan(d_det), np.inf, d_det)
+    d_pick = np.linalg.norm(pick - prev, axis=1)
+    mine = np.argmin(np.abs(d_det - d_pick[:, None]), axis=1)  # the start the choice came from
+    rows = np.arange(len(cand))
+    own = (count[rows, mine] > 0).any(axis=1)  # the choice itself may take another turn
+    # a start with such a joint that could come near the choice (the margin to starts without one is checked
+    # by the caller)
+    rivals = (lower <= (d_pick + 2 * tol)[:, None]) & (count > 0).any(axis=2)
+    rivals[rows, mine] = False
+    return own | rivals.any(axis=1)
 
 
 def _stood_at(q: Array, start: Array, resets: Array | None) -> Array:

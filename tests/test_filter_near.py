@@ -63,6 +63,23 @@ def test_near_program_without_joint_moves_follows_long_programs_exactly(seed):
     np.testing.assert_allclose(fast, exact, atol=1e-9)
 
 
+@pytest.mark.parametrize("seed", [6, 22])
+def test_near_program_keeps_the_exact_turn_at_half_turns_and_limits(seed):
+    """Targets over whole turns (joints to +-180 deg, joint limits +-360 deg) without joint moves: a start's joint
+    half a turn from the joints before, or within its error of a limit, takes another turn once refined (seed 6:
+    joint 4 at 180 deg from the one before; seed 22: joint 6 at -360 deg). Those rows are refined in full: the
+    exact rule's choices (both-NaN rows: no solution either way)."""
+    ctrl, rng = _factory_ur(seed)
+    chain = filtering.controller_chain(ctrl, "controller")
+    targets = chain.pose(rng.uniform(-np.pi, np.pi, (300, 6)))
+    start = np.radians([0.0, -90.0, 90.0, -90.0, -90.0, 0.0])
+    solver = ik.Solver(chain)
+    exact = filtering._near_sequence(ctrl, solver.solutions(targets), start, anyway=True)[0]
+    fast = filtering._near_program(ctrl, solver, targets, start, None)
+    assert (np.isnan(fast) == np.isnan(exact)).all()
+    np.testing.assert_allclose(np.nan_to_num(fast), np.nan_to_num(exact), atol=1e-9)
+
+
 def test_near_sequence_until_stops_where_the_follow_meets_an_earlier_one():
     """``until``: the follow stops at the first row whose choice equals the earlier follow's, returning only the
     rows before it; a follow that never meets it returns every row."""
