@@ -137,6 +137,23 @@ class Cell:
             self.proc.join(5)
 
 
+def unresolved_floor(robot: str, seed: int, order: float = 12.0, span_deg: float = 100.0) -> tuple[float, float]:
+    """Mean and max (mm) of what the realistic cell's transmission-error terms above ``order`` cycles per joint
+    revolution alone move the TCP, at 2,000 random joints within +-``span_deg`` (the same seeded cell as the
+    child's: the sim's truth, as ``truth`` requests read it). Those terms (intermediate stages, gear mesh)
+    repeat every few degrees: a joint seen at one angle per calibration configuration cannot resolve them."""
+    from metrology.kinematics import forward
+    from sim.cell import make_sim_cell
+
+    cell = make_sim_cell(robot, seed=seed, joint_errors="realistic")
+    je, model = cell.robot.joint_errors, cell.robot.true_model
+    q = np.random.default_rng(0).uniform(-span_deg, span_deg, (2000, je.orders.shape[0]))
+    high = np.where(je.orders > order, je.amplitude_deg, 0.0)
+    e = np.sum(high[None] * np.sin(je.orders[None] * np.radians(q)[:, :, None] + je.phase_rad[None]), axis=2)
+    d = np.linalg.norm(forward(model, np.radians(q + e))[:, :3, 3] - forward(model, np.radians(q))[:, :3, 3], axis=1)
+    return float(d.mean()), float(d.max())
+
+
 def run_job(
     workdir: Path, robot: str, seed: int, joint_errors: str, model: str, args: argparse.Namespace
 ) -> dict[str, Any]:
@@ -243,6 +260,14 @@ def main(argv: list[str]) -> int:
         f"bench/live_ur10e.py: {args.robot}, {args.configs} + {args.validation} sweeps of 6 x 20 deg through "
         f"arcpose serve (UR driver + emScon driver against emulators), seed {args.seed}, sim x{args.rtf:g}"
     )
+    hi_mean, hi_max = unresolved_floor(args.robot, args.seed)
+    print(
+        f"  the cell's truth: its transmission-error terms above 12 cycles per joint turn alone move the TCP by "
+        f"{hi_mean:.4f} mm mean, {hi_max:.4f} mm max (2,000 random joints within +-100 deg)",
+        flush=True,
+    )
+    if not chosen:
+        return 0
     out: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="arcpose-live-") as tmp:
         for name in chosen:
