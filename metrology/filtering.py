@@ -137,7 +137,6 @@ def _near_sequence(
     n_t = len(sols)
     out = np.full((n_t, sols.shape[2]), np.nan)
     margin = np.full(n_t, np.inf)
-    q = np.asarray(start, dtype=float)
     lo, hi = model.limits[:, 0] - 1e-6, model.limits[:, 1] + 1e-6
     two_pi = 2 * math.pi
     if prev is not None:
@@ -155,26 +154,51 @@ def _near_sequence(
             with np.errstate(invalid="ignore"):  # inf - inf where no solution is within reach
                 margin = ds[:, 1] - ds[:, 0]
         return out, np.where(np.isnan(margin), np.inf, margin)
+    # a loop over Python floats (each choice depends on the one before; numpy's per-call cost on 8 x 6 numbers
+    # is most of the time), the same arithmetic as the vectorised branch above
+    lo_l, hi_l = lo.tolist(), hi.tolist()
+    n = sols.shape[2]
+    rows = sols.tolist()
+    usable = (~np.isnan(sols).any(axis=2)).tolist()
+    jumped = None if resets is None else np.isfinite(resets).all(axis=1).tolist()
+    here = np.asarray(start, dtype=float).tolist()
+    inf = math.inf
     for k in range(n_t):
-        if resets is not None and np.isfinite(resets[k]).all():
-            q = resets[k]
-        c = sols[k]
-        w = c + two_pi * np.round((q - c) / two_pi)  # each joint's turn nearest q
-        w = np.where(w > hi, w - two_pi, np.where(w < lo, w + two_pi, w))
-        inside = np.all((w >= lo) & (w <= hi), axis=1)
-        d = np.linalg.norm(w - q, axis=1)
-        d = np.where(np.isnan(d), np.inf, d)
-        if not np.isfinite(d).any():
+        if jumped is not None and jumped[k]:
+            here = resets[k].tolist()
+        found = []  # (distance, inside the limits, joints) of each usable solution
+        for c, ok in zip(rows[k], usable[k], strict=True):
+            if not ok:
+                continue
+            w = [0.0] * n
+            s2 = 0.0
+            inside = True
+            for j in range(n):
+                x = c[j]
+                v = x + two_pi * round((here[j] - x) / two_pi)  # the turn nearest the joints before
+                if v > hi_l[j]:
+                    v -= two_pi
+                elif v < lo_l[j]:
+                    v += two_pi
+                if v < lo_l[j] or v > hi_l[j]:
+                    inside = False
+                e = v - here[j]
+                s2 += e * e
+                w[j] = v
+            found.append((math.sqrt(s2), inside, w))
+        if not found:
             continue
         # none within the limits: the nearest anyway, for the limit check to name
-        dd = np.where(inside, d, np.inf) if inside.any() else d
-        pick = w[int(np.argmin(dd))]
-        two = np.partition(dd, 1)[:2] if len(dd) > 1 else np.array([dd[0], np.inf])
-        margin[k] = two[1] - two[0] if np.isfinite(two[1]) else np.inf
-        if until is not None and np.array_equal(pick, until[k]):
+        any_inside = any(f[1] for f in found)
+        dd = [f[0] if (f[1] or not any_inside) else inf for f in found]
+        best = min(range(len(dd)), key=dd.__getitem__)
+        second = min((d for i, d in enumerate(dd) if i != best), default=inf)
+        margin[k] = second - dd[best] if second < inf else inf
+        pick = found[best][2]
+        if until is not None and until[k].tolist() == pick:
             return out[:k], margin[:k]
         out[k] = pick
-        q = pick
+        here = pick
     return out, margin
 
 
