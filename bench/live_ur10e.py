@@ -15,7 +15,9 @@ Runs, on the same seed and plan:
 
 - ``ideal``: the arm with ideal joints (the baseline);
 - ``realistic``: realistic joints (transmission error, backlash, noise: ``docs/joints.md``);
-- ``realistic, geometric``: the same with ``model`` ``geometric`` (what a geometric model leaves).
+- ``realistic, geometric``: the same with ``model`` ``geometric`` (what a geometric model leaves);
+- ``low`` (not run by default, a diagnostic): the same realistic joints without their transmission-error terms
+  above 12 cycles per joint turn, which a joint seen at one angle per configuration cannot resolve.
 
 Goals (issue 12): realistic, mean <= 0.020 mm and max <= 0.060 mm against the truth.
 
@@ -51,8 +53,15 @@ def _cell_main(conn, host: str, robot: str, seed: int, joint_errors: str, rtf: f
     from sim.emulators.emscon import EmsconEmulator
     from sim.emulators.ur import URControllerEmulator
 
+    errors: Any = joint_errors
+    if joint_errors == "realistic-low":  # the same realistic joints without their terms above 12 cycles a turn
+        from dataclasses import replace
+
+        je = make_sim_cell(robot, seed=seed, joint_errors="realistic").robot.joint_errors
+        errors = replace(je, amplitude_deg=np.where(je.orders > 12, 0.0, je.amplitude_deg))
+
     async def main() -> None:
-        cell = make_sim_cell(robot, seed=seed, joint_errors=joint_errors, real_time_factor=rtf, connected=True)
+        cell = make_sim_cell(robot, seed=seed, joint_errors=errors, real_time_factor=rtf, connected=True)
         ur = URControllerEmulator(host, robot=cell.robot)
         try:
             await ur.start()
@@ -254,6 +263,7 @@ def main(argv: list[str]) -> int:
         "ideal": ("ideal", "auto"),
         "realistic": ("realistic", "auto"),
         "geometric": ("realistic", "geometric"),
+        "low": ("realistic-low", "auto"),  # a diagnostic: the realistic joints without their high orders
     }
     chosen = [r.strip() for r in args.runs.split(",") if r.strip()]
     print(
