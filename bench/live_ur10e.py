@@ -15,7 +15,9 @@ Runs, on the same seed and plan:
 
 - ``ideal``: the arm with ideal joints (the baseline);
 - ``realistic``: realistic joints (transmission error, backlash, noise: ``docs/joints.md``);
-- ``realistic, geometric``: the same with ``model`` ``geometric`` (what a geometric model leaves).
+- ``realistic, geometric``: the same with ``model`` ``geometric`` (what a geometric model leaves);
+- ``low`` (not run by default, a diagnostic): the same realistic joints without their transmission-error terms
+  above 12 cycles per joint turn, which a joint seen at one angle per configuration cannot resolve.
 
 Goals (issue 12): realistic, mean <= 0.020 mm and max <= 0.060 mm against the truth.
 
@@ -51,8 +53,15 @@ def _cell_main(conn, host: str, robot: str, seed: int, joint_errors: str, rtf: f
     from sim.emulators.emscon import EmsconEmulator
     from sim.emulators.ur import URControllerEmulator
 
+    errors: Any = joint_errors
+    if joint_errors == "realistic-low":  # the same realistic joints without their terms above 12 cycles a turn
+        from dataclasses import replace
+
+        je = make_sim_cell(robot, seed=seed, joint_errors="realistic").robot.joint_errors
+        errors = replace(je, amplitude_deg=np.where(je.orders > 12, 0.0, je.amplitude_deg))
+
     async def main() -> None:
-        cell = make_sim_cell(robot, seed=seed, joint_errors=joint_errors, real_time_factor=rtf, connected=True)
+        cell = make_sim_cell(robot, seed=seed, joint_errors=errors, real_time_factor=rtf, connected=True)
         ur = URControllerEmulator(host, robot=cell.robot)
         try:
             await ur.start()
@@ -137,6 +146,23 @@ class Cell:
             self.proc.join(5)
 
 
+def unresolved_floor(robot: str, seed: int, order: float = 12.0, span_deg: float = 100.0) -> tuple[float, float]:
+    """Mean and max (mm) of what the realistic cell's transmission-error terms above ``order`` cycles per joint
+    revolution alone move the TCP, at 2,000 random joints within +-``span_deg`` (the same seeded cell as the
+    child's: the sim's truth, as ``truth`` requests read it). Those terms (intermediate stages, gear mesh)
+    repeat every few degrees: a joint seen at one angle per calibration configuration cannot resolve them."""
+    from metrology.kinematics import forward
+    from sim.cell import make_sim_cell
+
+    cell = make_sim_cell(robot, seed=seed, joint_errors="realistic")
+    je, model = cell.robot.joint_errors, cell.robot.true_model
+    q = np.random.default_rng(0).uniform(-span_deg, span_deg, (2000, je.orders.shape[0]))
+    high = np.where(je.orders > order, je.amplitude_deg, 0.0)
+    e = np.sum(high[None] * np.sin(je.orders[None] * np.radians(q)[:, :, None] + je.phase_rad[None]), axis=2)
+    d = np.linalg.norm(forward(model, np.radians(q + e))[:, :3, 3] - forward(model, np.radians(q))[:, :3, 3], axis=1)
+    return float(d.mean()), float(d.max())
+
+
 def run_job(
     workdir: Path, robot: str, seed: int, joint_errors: str, model: str, args: argparse.Namespace
 ) -> dict[str, Any]:
@@ -159,7 +185,9 @@ def run_job(
             with srv.client(timeout=60.0, headers={"Authorization": f"Bearer {TOKEN}"}) as c:
                 body = {
                     "robot": robot,
-                    "configurations": {"planned": {"count": args.configs, "seed": seed}},
+                    "configurations": {
+                        "planned": {"count": args.configs, "seed": seed, "index": args.index, "pool": args.pool}
+                    },
                     "validation": {"planned": {"count": args.validation, "seed": seed + 1}},
                     "settle_s": 0,
                     "speed_deg_s": args.speed,
@@ -223,6 +251,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--configs", type=int, default=56)
     ap.add_argument("--validation", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--index", default="O1", help="the planner's criterion for the calibration set (default O1)")
+    ap.add_argument("--pool", type=int, default=600, help="the planner's pool of candidates (default 600)")
     ap.add_argument("--rtf", type=float, default=10.0, help="simulated seconds per real second (default 10)")
     ap.add_argument("--speed", type=float, default=60.0, help="joint speed of the job, deg/s (default 60)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds a job may take (default 1800)")
@@ -233,12 +263,21 @@ def main(argv: list[str]) -> int:
         "ideal": ("ideal", "auto"),
         "realistic": ("realistic", "auto"),
         "geometric": ("realistic", "geometric"),
+        "low": ("realistic-low", "auto"),  # a diagnostic: the realistic joints without their high orders
     }
     chosen = [r.strip() for r in args.runs.split(",") if r.strip()]
     print(
         f"bench/live_ur10e.py: {args.robot}, {args.configs} + {args.validation} sweeps of 6 x 20 deg through "
         f"arcpose serve (UR driver + emScon driver against emulators), seed {args.seed}, sim x{args.rtf:g}"
     )
+    hi_mean, hi_max = unresolved_floor(args.robot, args.seed)
+    print(
+        f"  the cell's truth: its transmission-error terms above 12 cycles per joint turn alone move the TCP by "
+        f"{hi_mean:.4f} mm mean, {hi_max:.4f} mm max (2,000 random joints within +-100 deg)",
+        flush=True,
+    )
+    if not chosen:
+        return 0
     out: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="arcpose-live-") as tmp:
         for name in chosen:
