@@ -262,7 +262,7 @@ def _fit_kinds(
             # Honest sigma: the part of a transmission error the harmonics cannot follow is shared by the
             # points of a sweep (joints 1..n-1 stand still), which a per-point noise model does not see. The
             # covariance is the leave-one-sweep-out jackknife.
-            result = identify(rigid, data, compliance=comp, joint_errors=terms_je, groups=groups)
+            result = identify(rigid, data, compliance=comp, joint_errors=terms_je, groups=groups, free_orders=True)
         out[kind] = (result, choice.to_dict())
     return out
 

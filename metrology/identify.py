@@ -26,6 +26,7 @@ from metrology.robot import RobotModel, parameter_is_angle, parameter_names
 
 ANGLE_SCALE_MM = 1000.0  # 1 mrad is weighed like 1 mm when scaling columns for the rank test
 MODES = ("points", "poses")
+FREE_ORDER_SNR = 6.0  # a term's order counts as estimated (free_orders) when its amplitude is this many sigma
 
 
 @dataclass(frozen=True)
@@ -249,6 +250,7 @@ def identify(
     compliance: ComplianceTerms | None = None,
     joint_errors: JointErrorTerms | None = None,
     groups: Array | None = None,
+    free_orders: bool = False,
 ) -> Identification:
     """Identify the kinematic parameters of ``nominal`` from poses or raw points, and the joint
     compliance terms and the joints' transmission-error coefficients too when given, in one solve.
@@ -259,6 +261,10 @@ def identify(
     so that an error the model cannot follow and that a sweep's points share (such as the part
     of a joint's transmission error beyond the identified harmonics, constant over a last-joint
     sweep) shows in the sigmas.
+    ``free_orders``: the orders of the transmission-error terms were estimated from these data too
+    (:func:`metrology.joint_error_orders.choose_harmonics` moves them off its grid), so the jackknife
+    covariance takes each well-determined term's order as one more free parameter (its derivative
+    column), and the coefficients' sigmas include what the order's uncertainty does to them.
     """
     n = nominal.n_joints
     g = _geometric_size(n)
@@ -311,7 +317,24 @@ def identify(
     chi2 = float(cost / dof) if dof > 0 else float("nan")
     cov = None
     if groups is not None:
-        cov = _jackknife_covariance(js, r, np.repeat(np.asarray(groups), r.size // len(groups)))
+        row_group = np.repeat(np.asarray(groups), r.size // len(groups))
+        cov = _jackknife_covariance(js, r, row_group)
+        if cov is not None and joint_errors is not None and free_orders:
+            oc = _order_columns(p, n, data, white, extra, joint_errors, g + nc)
+            sig_full = np.zeros(len(p))
+            sig_full[idx] = np.sqrt(np.diag(cov)) * scale
+            amp, k = [], g + nc
+            for hs in joint_errors.harmonics.values():
+                for i in range(len(hs)):
+                    a2 = p[k + i] ** 2 + p[k + len(hs) + i] ** 2
+                    s2 = sig_full[k + i] ** 2 + sig_full[k + len(hs) + i] ** 2
+                    amp.append(a2 > FREE_ORDER_SNR**2 * s2 if s2 > 0 else False)
+                k += 2 * len(hs)
+            amp = np.array(amp, dtype=bool)
+            if amp.any():
+                c2 = _jackknife_covariance(np.concatenate([js, oc[:, amp]], axis=1), r, row_group)
+                if c2 is not None:
+                    cov = c2[: js.shape[1], : js.shape[1]]
     if cov is not None:
         cov = cov * np.outer(scale, scale)
     else:
@@ -352,6 +375,25 @@ def identify(
         vector=p,
         error_terms=joint_errors,
     )
+
+
+def _order_columns(
+    p: Array, n: int, data: PoseSet | PointSet, white: Array | None, extra: _Extra, terms: JointErrorTerms, start: int
+) -> Array:
+    """Unit-norm whitened Jacobian columns of each transmission-error term's order (frequency) at ``p``:
+    d/dh of ``c cos(h q) + s sin(h q)`` times the joint's own column. ``start``: the terms' first index in p."""
+    _, jac = _residuals(p, n, data, white, extra)
+    rows = jac.shape[0] // data.joints.shape[0]
+    cols, k = [], start
+    for j, hs in terms.harmonics.items():
+        q = np.repeat(data.joints[:, j - 1], rows)
+        th = jac[:, 6 + 5 * (j - 1) + 4]
+        for i, h in enumerate(hs):
+            c, s_ = p[k + i], p[k + len(hs) + i]
+            col = th * q * (-c * np.sin(h * q) + s_ * np.cos(h * q))
+            cols.append(col / max(np.linalg.norm(col), 1e-300))
+        k += 2 * len(hs)
+    return np.column_stack(cols)
 
 
 def _jackknife_covariance(jac: Array, r: Array, row_group: Array) -> Array | None:

@@ -14,6 +14,13 @@ when the best addition lowers the held-out error by less than ``gain`` times the
 variance (a useless pair raises it by about 2 of them; the best of some hundreds of useless
 candidates can still lower it by a few, hence 8).
 
+The grid is a discretisation, not a claim about the error: over a calibrated range of less than a
+turn, a term between two grid orders is followed by neither well. So each chosen order is then moved
+off the grid, by up to one grid step, to where the same grouped held-out error is least (a coordinate
+search in steps of 0.05, ``REFINE_PASSES`` passes over the chosen orders). Since the orders are then
+estimated from the data, :func:`metrology.identify.identify` (``free_orders``) takes the order of each
+well-determined term as a free parameter in its jackknife covariance, so the sigmas include it.
+
 The problem is linearised at the fit without joint errors (geometric or compliant): the error terms
 are small angle offsets, so the Jacobian there is exact to first order. Every trial is then a
 solve of normal equations assembled once (fold by fold), which keeps the search to milliseconds.
@@ -50,6 +57,7 @@ class OrderChoice:
     held_out_variance: float = float("nan")  # mean squared whitened held-out residual of the choice
 
     candidates: dict[int, int] = field(default_factory=dict)  # highest order tried per joint
+    refined: list[dict] = field(default_factory=list)  # per chosen pair: joint, order after refinement
 
     def to_dict(self) -> dict:
         return {
@@ -58,6 +66,7 @@ class OrderChoice:
             "held_out_sse_start": self.start_sse,
             "held_out_variance": self.held_out_variance,
             "additions": self.steps,
+            "refined": self.refined,
         }
 
 
@@ -87,6 +96,7 @@ def choose_harmonics(
     folds: int = FOLDS,
     gain: float = GAIN,
     joints: tuple[int, ...] | None = None,
+    refine: bool = True,
 ) -> OrderChoice:
     """Greedy forward selection of harmonics on held-out sweeps, linearised at ``base`` (an
     identification of the same data without joint errors). ``groups`` gives each observation's
@@ -119,13 +129,11 @@ def choose_harmonics(
     used = cols_fixed + [c for k in keys for c in pairs[k]]
     a = jac[:, used]
     a = a / np.maximum(np.linalg.norm(a, axis=0), 1e-300)
-    folds_data = []
-    for f in range(folds):
-        m = fold_of == f
-        if m.any():
-            folds_data.append((a[m].T @ a[m], a[m].T @ r[m], float(r[m] @ r[m])))
+    masks = [fold_of == f for f in range(folds) if (fold_of == f).any()]
+    folds_data = [(a[m].T @ a[m], a[m].T @ r[m], float(r[m] @ r[m])) for m in masks]
     g_all = sum(g for g, *_ in folds_data)
     b_all = sum(b for _, b, _ in folds_data)
+
     n_rows = r.size
     fixed = list(range(len(cols_fixed)))
     cand = np.arange(len(cols_fixed), len(used)).reshape(-1, 2)  # (K, 2) positions of each pair
@@ -168,10 +176,86 @@ def choose_harmonics(
         cols += list(cand[best])
         sse, trial = sse_of(cols)
         out.steps.append({"joint": keys[best][0], "harmonic": keys[best][1], "held_out_sse": sse})
-    chosen_keys = [keys[i] for i in chosen]
+    chosen_keys: list[tuple[int, float]] = [keys[i] for i in chosen]
+    if refine and chosen_keys:
+        qrow = np.repeat(data.joints, rows, axis=0)
+        theta = {j: jac[:, 6 + 5 * (j - 1) + 4] for j, _ in chosen_keys}
+        for _ in range(REFINE_PASSES):
+            chosen_keys, sse = _refine_orders(chosen_keys, r, jac[:, cols_fixed], theta, qrow, fold_of, folds)
+        out.refined = [{"joint": j, "harmonic": h} for j, h in chosen_keys]
     out.held_out_variance = sse / n_rows
     harm: dict[int, list[int]] = {}
     for j, h in chosen_keys:
         harm.setdefault(j, []).append(h)
     out.harmonics = {j: tuple(sorted(h)) for j, h in sorted(harm.items())}
     return out
+
+
+REFINE_HALF_WIDTH = 0.5  # each chosen order moves by up to this much (the candidate grid's step)
+REFINE_STEP = 0.05
+REFINE_PASSES = 2  # coordinate-search passes over all chosen orders
+REFINE_SEPARATION = 0.25  # two orders of one joint stay at least this far apart
+MIN_ORDER = 1.0  # lowest order: slower terms are, over less than a turn, a near-constant the theta offset holds
+
+
+def _pair_columns(theta: dict[int, Array], qrow: Array, j: int, h: float) -> Array:
+    """The (rows, 2) Jacobian columns of joint ``j``'s cos and sin terms of order ``h``."""
+    arg = h * qrow[:, j - 1]
+    return np.column_stack([theta[j] * np.cos(arg), theta[j] * np.sin(arg)])
+
+
+def _cv_sse(x: Array, r: Array, fold_of: Array, folds: int) -> float:
+    """Held-out SSE of least squares on the columns ``x`` in grouped ``folds``-fold cross-validation."""
+    x = x / np.maximum(np.linalg.norm(x, axis=0), 1e-300)
+    g_all, b_all = x.T @ x, x.T @ r
+    total = 0.0
+    eye = 1e-12 * np.eye(x.shape[1])
+    for f in range(folds):
+        m = fold_of == f
+        if not m.any():
+            continue
+        xf, rf = x[m], r[m]
+        beta = np.linalg.solve(g_all - xf.T @ xf + eye, b_all - xf.T @ rf)
+        e = rf - xf @ beta
+        total += float(e @ e)
+    return total
+
+
+def _refine_orders(
+    keys: list[tuple[int, float]],
+    r: Array,
+    fixed: Array,
+    theta: dict[int, Array],
+    qrow: Array,
+    fold_of: Array,
+    folds: int,
+) -> tuple[list[tuple[int, float]], float]:
+    """Move each chosen order off the candidate grid to where the held-out error is least.
+
+    The grid is a discretisation, not a claim about the error: an intermediate gear stage turns a
+    non-integer number of times per joint turn, and over a range of less than a turn a term between two
+    grid orders is followed by neither. Coordinate search, one order at a time, within
+    ``REFINE_HALF_WIDTH`` of where it was chosen, by the same grouped cross-validation."""
+
+    def column_pair(j: int, h: float) -> Array:
+        return _pair_columns(theta, qrow, j, h)
+
+    keys = list(keys)
+    cols = [column_pair(j, h) for j, h in keys]
+
+    def sse_with(k: int, pair: Array) -> float:
+        x = np.concatenate([fixed] + [pair if i == k else c for i, c in enumerate(cols)], axis=1)
+        return _cv_sse(x, r, fold_of, folds)
+
+    best = sse_with(-1, cols[0])
+    offsets = np.arange(-REFINE_HALF_WIDTH, REFINE_HALF_WIDTH + 1e-9, REFINE_STEP)
+    for k, (j, h0) in enumerate(keys):
+        others = [h for i, (jj, h) in enumerate(keys) if jj == j and i != k]
+        for h in h0 + offsets:
+            if h < MIN_ORDER or abs(h - h0) < 1e-9 or any(abs(h - o) < REFINE_SEPARATION for o in others):
+                continue
+            pair = column_pair(j, h)
+            sse = sse_with(k, pair)
+            if sse < best:
+                best, keys[k], cols[k] = sse, (j, round(float(h), 4)), pair
+    return keys, best

@@ -234,3 +234,21 @@ def test_highest_order_tried_follows_the_spacing_of_the_angles():
     assert orders[1] == 28
     assert orders[2] == 9
     assert orders[3] == 4
+
+
+def test_refinement_moves_a_chosen_order_off_the_grid_towards_the_error():
+    """metrology.joint_error_orders: a term at order 2.3 chosen on the half-order grid as 2.5 is moved
+    to where grouped cross-validation puts it (within a step of 0.05), not left on the grid; a second
+    order of the same joint keeps its distance."""
+    from metrology.joint_error_orders import REFINE_SEPARATION, _refine_orders
+
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-1.4, 1.4, 300)
+    qrow = np.column_stack([q, np.zeros_like(q)])
+    r = 0.8 * np.cos(2.3 * q) - 0.5 * np.sin(2.3 * q) + 0.3 * np.sin(6.0 * q) + 0.02 * rng.normal(size=q.size)
+    fixed = np.ones((q.size, 1))
+    fold_of = np.arange(q.size) % 5
+    keys, sse = _refine_orders([(1, 2.5), (1, 6.0)], r, fixed, {1: np.ones_like(q)}, qrow, fold_of, 5)
+    assert abs(keys[0][1] - 2.3) <= 0.051 and abs(keys[1][1] - 6.0) <= 0.051
+    assert abs(keys[0][1] - keys[1][1]) >= REFINE_SEPARATION
+    assert sse < 2.0 * 0.02**2 * q.size  # down to the noise
