@@ -15,9 +15,11 @@ variance (a useless pair raises it by about 2 of them; the best of some hundreds
 candidates can still lower it by a few, hence 8).
 
 The grid is a discretisation, not a claim about the error: over a calibrated range of less than a
-turn, a term between two grid orders is followed by neither well. So each chosen order is then moved
-off the grid, by up to one grid step, to where the same grouped held-out error is least (a coordinate
-search in steps of 0.05, ``REFINE_PASSES`` passes over the chosen orders). Since the orders are then
+turn, a term between two grid orders is followed by neither well. So before each addition the
+``TOP_K`` best grid candidates are each moved off the grid, by up to one grid step, to where the same
+grouped held-out error is least (a search in steps of 0.05), and the best of them, refined, is what
+the gain test judges and what is added; once the selection stops, ``REFINE_PASSES`` coordinate-search
+passes refine every chosen order again with the others in place. Since the orders are then
 estimated from the data, :func:`metrology.identify.identify` (``free_orders``) takes the order of each
 well-determined term as a free parameter in its jackknife covariance, so the sigmas include it.
 
@@ -39,7 +41,7 @@ from metrology.identify import Identification, PointSet, PoseSet, _residuals, _w
 from metrology.joint_errors import MAX_HARMONIC, JointErrorTerms
 
 MAX_ORDER = 32  # a ceiling: the spacing of each joint's angles sets its own (see _max_orders)
-FOLDS = 5
+FOLDS = 20  # more folds: each trial fit sees 95 % of the sweeps, nearer to the final fit than 80 % (5 folds)
 GAIN = 8.0
 ORDER_STEP = 0.5  # candidate orders on a half-integer grid: gear stages need not turn whole times per joint turn
 SAMPLES_PER_PAIR = 6  # up to order distinct angles / 6 is always tried (too few angles for any more: see below)
@@ -119,7 +121,7 @@ def choose_harmonics(
     row_group = np.repeat(np.asarray(groups), rows)
     fold_of = np.unique(row_group, return_inverse=True)[1] % folds
     # the pair (cos h, sin h) of joint j: columns n_fixed + position in cand's order
-    pairs: dict[tuple[int, int], list[int]] = {}
+    pairs: dict[tuple[int, float], list[int]] = {}
     k = n_fixed
     for j, hs in cand.harmonics.items():
         for i, h in enumerate(hs):
@@ -133,6 +135,18 @@ def choose_harmonics(
     folds_data = [(a[m].T @ a[m], a[m].T @ r[m], float(r[m] @ r[m])) for m in masks]
     g_all = sum(g for g, *_ in folds_data)
     b_all = sum(b for _, b, _ in folds_data)
+
+    def replace_pair(k: int, pair: Array) -> None:
+        """Put the (unnormalised) columns ``pair`` in place of candidate pair ``k`` (a refined order)."""
+        nonlocal g_all, b_all
+        c = cand[k]
+        a[:, c] = pair / np.maximum(np.linalg.norm(pair, axis=0), 1e-300)
+        for m, (g, b, _) in zip(masks, folds_data, strict=True):
+            g[:, c] = a[m].T @ a[m][:, c]
+            g[c, :] = g[:, c].T
+            b[c] = a[m][:, c].T @ r[m]
+        g_all = sum(g for g, *_ in folds_data)
+        b_all = sum(b for _, b, _ in folds_data)
 
     n_rows = r.size
     fixed = list(range(len(cols_fixed)))
@@ -167,19 +181,43 @@ def choose_harmonics(
     sse, trial = sse_of(cols)
     out = OrderChoice({}, start_sse=sse, candidates=orders)
     chosen: list[int] = []
+    chosen_keys: list[tuple[int, float]] = []
+    qrow = np.repeat(data.joints, rows, axis=0)
+    theta = {j: jac[:, 6 + 5 * (j - 1) + 4] for j in orders}
     while len(chosen) < len(keys):
         trial[chosen] = np.inf
-        best = int(np.argmin(trial))
-        if not sse - trial[best] >= gain * sse / n_rows:
-            break
+        if refine:
+            best_sse, best, best_key = np.inf, -1, None
+            for i in np.argsort(trial)[:TOP_K]:
+                if not np.isfinite(trial[i]):
+                    continue
+                ks, ss = _refine_orders(
+                    chosen_keys + [keys[i]],
+                    r,
+                    jac[:, cols_fixed],
+                    theta,
+                    qrow,
+                    fold_of,
+                    folds,
+                    which=[len(chosen_keys)],
+                )
+                if ss < best_sse:
+                    best_sse, best, best_key = ss, int(i), ks[-1]
+            if best < 0 or not sse - best_sse >= gain * sse / n_rows:
+                break
+            replace_pair(best, _pair_columns(theta, qrow, *best_key))
+            key = best_key
+        else:
+            best = int(np.argmin(trial))
+            if not sse - trial[best] >= gain * sse / n_rows:
+                break
+            key = keys[best]
         chosen.append(best)
+        chosen_keys.append(key)
         cols += list(cand[best])
         sse, trial = sse_of(cols)
-        out.steps.append({"joint": keys[best][0], "harmonic": keys[best][1], "held_out_sse": sse})
-    chosen_keys: list[tuple[int, float]] = [keys[i] for i in chosen]
+        out.steps.append({"joint": key[0], "harmonic": key[1], "held_out_sse": sse})
     if refine and chosen_keys:
-        qrow = np.repeat(data.joints, rows, axis=0)
-        theta = {j: jac[:, 6 + 5 * (j - 1) + 4] for j, _ in chosen_keys}
         for _ in range(REFINE_PASSES):
             chosen_keys, sse = _refine_orders(chosen_keys, r, jac[:, cols_fixed], theta, qrow, fold_of, folds)
         out.refined = [{"joint": j, "harmonic": h} for j, h in chosen_keys]
@@ -193,6 +231,7 @@ def choose_harmonics(
 
 REFINE_HALF_WIDTH = 0.5  # each chosen order moves by up to this much (the candidate grid's step)
 REFINE_STEP = 0.05
+TOP_K = 3  # grid candidates refined before each addition: the best of them, refined, is added
 REFINE_PASSES = 2  # coordinate-search passes over all chosen orders
 REFINE_SEPARATION = 0.25  # two orders of one joint stay at least this far apart
 MIN_ORDER = 1.0  # lowest order: slower terms are, over less than a turn, a near-constant the theta offset holds
@@ -229,6 +268,7 @@ def _refine_orders(
     qrow: Array,
     fold_of: Array,
     folds: int,
+    which: list[int] | None = None,
 ) -> tuple[list[tuple[int, float]], float]:
     """Move each chosen order off the candidate grid to where the held-out error is least.
 
@@ -243,19 +283,55 @@ def _refine_orders(
     keys = list(keys)
     cols = [column_pair(j, h) for j, h in keys]
 
-    def sse_with(k: int, pair: Array) -> float:
-        x = np.concatenate([fixed] + [pair if i == k else c for i, c in enumerate(cols)], axis=1)
-        return _cv_sse(x, r, fold_of, folds)
+    def unit(x: Array) -> Array:
+        return x / np.maximum(np.linalg.norm(x, axis=0), 1e-300)
 
-    best = sse_with(-1, cols[0])
+    # rows sorted by fold, so that each fold is a contiguous slice (a view, not a copy)
+    order = np.argsort(fold_of, kind="stable")
+    fold, r_s = fold_of[order], r[order]
+    edges = np.r_[np.flatnonzero(np.r_[True, fold[1:] != fold[:-1]]), fold.size]
+    slices = [slice(edges[i], edges[i + 1]) for i in range(edges.size - 1)]
+
+    def scorer(k: int):
+        """Held-out SSE with pair ``k`` replaced by a trial pair: the rest solved once per fold, the
+        trial pair added by block elimination (a 2 x 2 Schur complement per fold)."""
+        x0 = unit(np.concatenate([fixed] + [c for i, c in enumerate(cols) if i != k], axis=1))[order]
+        g0, b0 = x0.T @ x0, x0.T @ r_s
+        gf = np.stack([x0[sl].T @ x0[sl] for sl in slices])
+        bf = np.stack([x0[sl].T @ r_s[sl] for sl in slices])
+        mf = np.linalg.inv(g0[None] - gf + 1e-12 * np.eye(x0.shape[1]))
+        df = np.einsum("fkl,fl->fk", mf, b0[None] - bf)
+        ef = [r_s[sl] - x0[sl] @ d for sl, d in zip(slices, df, strict=True)]
+
+        def sse(pair: Array) -> float:
+            p = unit(pair)[order]
+            u = (x0.T @ p)[None] - np.stack([x0[sl].T @ p[sl] for sl in slices])  # (F, k, 2)
+            pp = (p.T @ p)[None] - np.stack([p[sl].T @ p[sl] for sl in slices])
+            pr = (p.T @ r_s)[None] - np.stack([p[sl].T @ r_s[sl] for sl in slices])
+            mu = mf @ u
+            sc = pp - np.swapaxes(u, 1, 2) @ mu + 1e-12 * np.eye(2)
+            rr = pr - np.einsum("fka,fk->fa", u, df)
+            dc = np.linalg.solve(sc, rr[..., None])[..., 0]  # (F, 2)
+            total = 0.0
+            for i, sl in enumerate(slices):
+                e = ef[i] - (p[sl] - x0[sl] @ mu[i]) @ dc[i]
+                total += float(e @ e)
+            return total
+
+        return sse
+
+    best = scorer(0)(cols[0])
     offsets = np.arange(-REFINE_HALF_WIDTH, REFINE_HALF_WIDTH + 1e-9, REFINE_STEP)
     for k, (j, h0) in enumerate(keys):
+        if which is not None and k not in which:
+            continue
+        sse_with = scorer(k)
         others = [h for i, (jj, h) in enumerate(keys) if jj == j and i != k]
         for h in h0 + offsets:
             if h < MIN_ORDER or abs(h - h0) < 1e-9 or any(abs(h - o) < REFINE_SEPARATION for o in others):
                 continue
             pair = column_pair(j, h)
-            sse = sse_with(k, pair)
+            sse = sse_with(pair)
             if sse < best:
                 best, keys[k], cols[k] = sse, (j, round(float(h), 4)), pair
     return keys, best

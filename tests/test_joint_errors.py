@@ -166,6 +166,10 @@ def test_joint_error_model_calibrates_real_joints_far_better(real_case):
     assert g["mean"] > 0.05  # geometric-only cannot express the joint errors
     assert j["mean"] < g["mean"] / 2.5 and j["max"] < g["max"] / 2.0
     assert j["chosen"] == "joint-errors" and 6 in j["harmonics"]
+    # The orders are refined off the candidate grid of half orders (metrology.joint_error_orders).
+    refined = j["calibration"].selection["joint_error_orders"]["refined"]
+    assert len(refined) == sum(len(h) for h in j["harmonics"].values())
+    assert all(r["harmonic"] >= 1 for r in refined) and any(2 * r["harmonic"] % 1 for r in refined)
     z = j["z"]
     assert z.size >= 10 and 0.5 < z.std() < 2.0
 
