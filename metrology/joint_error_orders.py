@@ -243,23 +243,6 @@ def _pair_columns(theta: dict[int, Array], qrow: Array, j: int, h: float) -> Arr
     return np.column_stack([theta[j] * np.cos(arg), theta[j] * np.sin(arg)])
 
 
-def _cv_sse(x: Array, r: Array, fold_of: Array, folds: int) -> float:
-    """Held-out SSE of least squares on the columns ``x`` in grouped ``folds``-fold cross-validation."""
-    x = x / np.maximum(np.linalg.norm(x, axis=0), 1e-300)
-    g_all, b_all = x.T @ x, x.T @ r
-    total = 0.0
-    eye = 1e-12 * np.eye(x.shape[1])
-    for f in range(folds):
-        m = fold_of == f
-        if not m.any():
-            continue
-        xf, rf = x[m], r[m]
-        beta = np.linalg.solve(g_all - xf.T @ xf + eye, b_all - xf.T @ rf)
-        e = rf - xf @ beta
-        total += float(e @ e)
-    return total
-
-
 def _refine_orders(
     keys: list[tuple[int, float]],
     r: Array,
