@@ -3,62 +3,68 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+import gc
+import weakref
 
-from service.runner.events import EventTail, Notifier
+from service.runner.events import EventTail, Notifier, sse_wire
 
 
-class Encoder:
-    """Counts its calls; encodes an event as its id and kind."""
+class Event(dict):
+    """An event that a weak reference can watch (a plain dict cannot be)."""
 
-    def __init__(self) -> None:
-        self.calls: list[int] = []
 
-    def __call__(self, event: dict[str, Any]) -> bytes:
-        self.calls.append(event["id"])
-        return f"{event['id']}:{event['kind']};".encode()
+def _event(i: int) -> Event:
+    return Event(id=i, kind=f"k{i}", data={"n": i, "xyz_mm": [1.0, 2.0, 3.0]})
 
 
 def _tail(base: int, ids: range) -> EventTail:
     tail = EventTail()
     tail.begin("j", base)
     for i in ids:
-        tail.add("j", {"id": i, "kind": f"k{i}", "data": {}})
+        tail.add("j", _event(i))
     return tail
 
 
-def test_each_event_is_encoded_once_for_every_reader_and_joined_in_order() -> None:
-    tail, enc = _tail(10, range(11, 15)), Encoder()
-    assert tail.wire_after("j", 10, enc) == (b"11:k11;12:k12;13:k13;14:k14;", 14)
-    assert tail.wire_after("j", 12, enc) == (b"13:k13;14:k14;", 14)  # a second reader, further on
-    assert enc.calls == [11, 12, 13, 14]
-    assert tail.wire_after("j", 14, enc) == (b"", 14)  # nothing new: its own last id back
-    tail.add("j", {"id": 15, "kind": "k15", "data": {}})
-    assert tail.wire_after("j", 14, enc) == (b"15:k15;", 15)
-    assert enc.calls == [11, 12, 13, 14, 15]
+def test_the_events_past_a_readers_last_id_come_in_their_wire_form_joined_in_order() -> None:
+    tail = _tail(10, range(11, 15))
+    assert tail.wire_after("j", 10) == (b"".join(sse_wire(_event(i)) for i in range(11, 15)), 14)
+    assert tail.wire_after("j", 12) == (sse_wire(_event(13)) + sse_wire(_event(14)), 14)  # a reader further on
+    assert tail.wire_after("j", 14) == (b"", 14)  # nothing new: its own last id back
+    tail.add("j", _event(15))
+    assert tail.wire_after("j", 14) == (sse_wire(_event(15)), 15)
+    assert sse_wire(_event(15)) == b'id: 15\nevent: k15\ndata: {"n": 15, "xyz_mm": [1.0, 2.0, 3.0]}\n\n'
+
+
+def test_the_tail_keeps_the_bytes_and_not_the_events_objects() -> None:
+    tail = EventTail()
+    tail.begin("j", 0)
+    ev = _event(1)
+    watch = weakref.ref(ev)
+    tail.add("j", ev)
+    del ev
+    gc.collect()
+    assert watch() is None  # nothing of it for a garbage collection to walk
+    assert tail.wire_after("j", 0) == (sse_wire(_event(1)), 1)
 
 
 def test_the_store_answers_what_the_tail_does_not_hold() -> None:
-    tail, enc = _tail(10, range(11, 13)), Encoder()
-    assert tail.wire_after("j", 9, enc) is None  # behind the tail's base
-    assert tail.wire_after("other", 0, enc) is None  # a job not running here
+    tail = _tail(10, range(11, 13))
+    assert tail.wire_after("j", 9) is None  # behind the tail's base
+    assert tail.wire_after("other", 0) is None  # a job not running here
+    tail.add("other", _event(99))  # a job without a tail keeps nothing
+    assert tail.wire_after("other", 0) is None
     tail.end("j")
-    assert tail.wire_after("j", 12, enc) is None
-    assert enc.calls == []
+    assert tail.wire_after("j", 12) is None
 
 
-def test_after_the_tail_drops_its_older_half_the_wire_forms_stay_with_their_events() -> None:
-    tail, enc = EventTail(), Encoder()
+def test_after_the_tail_drops_its_older_half_it_keeps_the_rest_in_order() -> None:
+    tail = EventTail()
     tail.MAX = 8
     tail.begin("j", 0)
-    for i in range(1, 6):
-        tail.add("j", {"id": i, "kind": f"k{i}", "data": {}})
-    tail.wire_after("j", 0, enc)  # 1-5 encoded
-    for i in range(6, 10):  # the ninth event cuts the older half (1-4)
-        tail.add("j", {"id": i, "kind": f"k{i}", "data": {}})
-    assert tail.wire_after("j", 3, enc) is None  # dropped: the store has them
-    assert tail.wire_after("j", 4, enc) == (b"5:k5;6:k6;7:k7;8:k8;9:k9;", 9)
-    assert enc.calls == [1, 2, 3, 4, 5, 6, 7, 8, 9]
+    for i in range(1, 10):  # the ninth event cuts the older half (1-4)
+        tail.add("j", _event(i))
+    assert tail.wire_after("j", 3) is None  # dropped: the store has them
+    assert tail.wire_after("j", 4) == (b"".join(sse_wire(_event(i)) for i in range(5, 10)), 9)
 
 
 def test_wait_says_whether_it_was_woken_or_timed_out() -> None:
@@ -71,3 +77,9 @@ def test_wait_says_whether_it_was_woken_or_timed_out() -> None:
         return timed_out, await asyncio.wait_for(waiter, 1.0)
 
     assert asyncio.run(run()) == (False, True)
+
+
+def test_an_event_json_cannot_hold_ends_the_tail_and_never_raises_into_the_job() -> None:
+    tail = _tail(0, range(1, 3))
+    tail.add("j", Event(id=3, kind="point", data={"x": float("nan")}))  # the sink's call after a commit
+    assert not tail.active("j") and tail.wire_after("j", 2) is None  # its readers go to the store

@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import asyncio
 import bisect
+import json
+import logging
 import threading
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable
 from typing import Any
 
 from service.runner.loop_thread import soon_on
 from service.sequencer.engine import Engine
 from service.store import Store
 from service.store.store import TERMINAL_STATES
+
+log = logging.getLogger(__name__)
 
 
 class Notifier:
@@ -86,42 +89,58 @@ class Notifier:
                 self._seen[task] = (job_id, self.version(job_id))
 
 
+def sse_wire(event: dict[str, Any]) -> bytes:
+    """One committed event as event-stream readers receive it (Server-Sent Events, UTF-8)."""
+    data = json.dumps(event["data"], allow_nan=False)
+    return f"id: {event['id']}\nevent: {event['kind']}\ndata: {data}\n\n".encode()
+
+
 class EventTail:
-    """The committed events of the jobs running here, kept in memory, so that event-stream readers
-    (50 dashboards, say) need no store query per event.
+    """The committed events of the jobs running here, kept in memory in their wire form
+    (:func:`sse_wire`), so that event-stream readers (50 dashboards, say) need no store query and
+    no encoding per event and reader.
 
     ``begin(job, base)`` starts a job's tail at its newest stored event id ``base``: every later
-    event of that job passes through this runner's sink after its commit and is appended. A reader
-    asks :meth:`after` for the events past its last id; ``None`` means "ask the store" (the job is
-    not running here, the reader is behind ``base``, or the tail dropped what it needs).
+    event of that job passes through this runner's sink after its commit and is appended, encoded
+    once. Only the bytes are kept, not the event's objects: 20,000 kept events would otherwise be
+    some hundred thousand objects for every full garbage collection to walk, a pause of the
+    API's event loop that grows with the job. A reader asks :meth:`wire_after` for the events
+    past its last id; ``None`` means "ask the store" (the job is not running here, the reader is
+    behind ``base``, or the tail dropped what it needs).
     """
 
     MAX = 20_000  # events kept per job; older ones are read from the store
 
     def __init__(self) -> None:
-        # per job: base id, ids, events, and each event's wire form once a reader has asked for it
-        self._tails: dict[str, tuple[int, list[int], list[dict[str, Any]], list[bytes | None]]] = {}
+        self._tails: dict[str, tuple[int, list[int], list[bytes]]] = {}  # per job: base id, ids, wire forms
         self._dropped: dict[str, int] = {}
         self._lock = threading.Lock()  # the job's thread adds, the readers' loop reads
 
     def begin(self, job_id: str, base: int) -> None:
         with self._lock:
-            self._tails[job_id] = (base, [], [], [])
+            self._tails[job_id] = (base, [], [])
             self._dropped[job_id] = base
 
     def add(self, job_id: str, event: dict[str, Any]) -> None:
+        if job_id not in self._tails:
+            return
+        try:
+            wire = sse_wire(event)  # outside the lock: readers need not wait for the encoding
+        except (TypeError, ValueError) as exc:  # a value JSON cannot hold: never the job's problem
+            log.error("event %s of job %s has no wire form (%s): readers read the store", event.get("id"), job_id, exc)
+            self.end(job_id)
+            return
         with self._lock:
             tail = self._tails.get(job_id)
             if tail is None:
                 return
-            _, ids, events, wire = tail
+            _, ids, wires = tail
             ids.append(event["id"])
-            events.append(event)
-            wire.append(None)
+            wires.append(wire)
             if len(ids) > self.MAX:
                 cut = len(ids) // 2
                 self._dropped[job_id] = ids[cut - 1]
-                del ids[:cut], events[:cut], wire[:cut]
+                del ids[:cut], wires[:cut]
 
     def end(self, job_id: str) -> None:
         with self._lock:
@@ -131,7 +150,7 @@ class EventTail:
     def positions(self) -> dict[str, int]:
         """Each job's tail and the id of its newest event (its base if it has none yet)."""
         with self._lock:
-            return {job: (ids[-1] if ids else base) for job, (base, ids, *_) in self._tails.items()}
+            return {job: (ids[-1] if ids else base) for job, (base, ids, _) in self._tails.items()}
 
     def active(self, job_id: str) -> bool:
         return job_id in self._tails
@@ -142,31 +161,19 @@ class EventTail:
             tail = self._tails.get(job_id)
             if tail is None:
                 return None
-            base, ids, *_ = tail
+            base, ids, _ = tail
             return ids[-1] if ids else base
 
-    def after(self, job_id: str, last: int) -> list[dict[str, Any]] | None:
-        with self._lock:
-            tail = self._tails.get(job_id)
-            if tail is None or last < self._dropped[job_id]:
-                return None
-            _, ids, events, _ = tail
-            return events[bisect.bisect_right(ids, last) :]
-
-    def wire_after(self, job_id: str, last: int, encode: Callable[[dict[str, Any]], bytes]) -> tuple[bytes, int] | None:
+    def wire_after(self, job_id: str, last: int) -> tuple[bytes, int] | None:
         """The events past ``last`` in their wire form, joined, and the newest one's id (``last`` if
-        none); None as for :meth:`after`. Each event is encoded once, by the first reader that asks
-        (50 readers of one job share it), under the lock."""
+        none); None to ask the store (see the class)."""
         with self._lock:
             tail = self._tails.get(job_id)
             if tail is None or last < self._dropped[job_id]:
                 return None
-            _, ids, events, wire = tail
+            _, ids, wires = tail
             start = bisect.bisect_right(ids, last)
-            for i in range(start, len(ids)):
-                if wire[i] is None:
-                    wire[i] = encode(events[i])
-            return b"".join(wire[start:]), (ids[-1] if start < len(ids) else last)  # type: ignore[arg-type]
+            return b"".join(wires[start:]), (ids[-1] if start < len(ids) else last)
 
 
 class StoreSink:

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from typing import Any
-
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
@@ -12,16 +9,11 @@ from fastapi.responses import StreamingResponse
 from service.api.deps import Ctx, Reader
 from service.api.problems import responses
 from service.api.routes.jobs import stored_job
+from service.runner.events import sse_wire
 from service.sequencer.engine import TERMINAL
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 MAX_EVENT_ID = 2**63 - 1  # event ids are the store's 64-bit integers
-
-
-def _sse(event: dict[str, Any]) -> bytes:
-    """One event in the SSE wire form (UTF-8)."""
-    data = json.dumps(event["data"], allow_nan=False)
-    return f"id: {event['id']}\nevent: {event['kind']}\ndata: {data}\n\n".encode()
 
 
 @router.get(
@@ -47,15 +39,15 @@ async def events(
         idle = 0.0
         tail, notifier = ctx.runner.tail, ctx.runner.notifier
         while True:
-            # A job running here is served from memory: each event encoded once for all its readers,
-            # and what came since a reader's last wake-up sent as one chunk. The store answers for the
+            # A job running here is served from memory: each event was encoded once, as it came,
+            # and what came since a reader's last wake-up is sent as one chunk. The store answers for the
             # rest: replay from far back, or a job that is not running here.
-            live = tail.wire_after(job_id, last, _sse)
+            live = tail.wire_after(job_id, last)
             if live is not None:
                 chunk, last = live
             else:
                 batch = await run_in_threadpool(ctx.store.events, job_id, last, 500)
-                chunk = b"".join(_sse(ev) for ev in batch)
+                chunk = b"".join(sse_wire(ev) for ev in batch)
                 last = batch[-1]["id"] if batch else last
             if chunk:
                 idle = 0.0
@@ -66,7 +58,7 @@ async def events(
                 if job is None or job["state"] in {s.value for s in TERMINAL}:
                     final = await run_in_threadpool(ctx.store.events, job_id, last, 500)
                     if final:
-                        yield b"".join(_sse(ev) for ev in final)
+                        yield b"".join(sse_wire(ev) for ev in final)
                     return
             if ctx.runner.closing:
                 return  # the service is stopping
