@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import math
 import multiprocessing
@@ -233,6 +234,19 @@ async def _client(
         await c.close()
 
 
+@contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """The load generator's own heap frozen while it times requests (for the service's run and the
+    baseline's alike): a full collection of this process's objects (the bench's modules, clients,
+    results) would pause its loop, and that pause would count as the servers' latency."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 async def _subscriber(base: str, job_id: str, stop: asyncio.Event, out: dict) -> None:
     try:
         async with httpx.AsyncClient(base_url=base, timeout=httpx.Timeout(30.0, connect=5.0)) as c:
@@ -322,7 +336,8 @@ def part_load(
         pids = {"api": srv.pid} | ({"worker": srv.worker_pid()} if worker == "process" else {})
         pids["SSE readers"] = readers.pid
         cpu0 = {k: cpu_s(v) for k, v in pids.items()} | {"GET clients": _own_cpu_s()}
-        out = asyncio.run(_load(srv.url, job, rate, clients, seconds))
+        with _frozen_heap():
+            out = asyncio.run(_load(srv.url, job, rate, clients, seconds))
         cpu1 = {k: cpu_s(v) for k, v in pids.items()} | {"GET clients": _own_cpu_s()}
         stop.set()
         out |= results.get(timeout=30)
@@ -435,7 +450,8 @@ def part_identify(tmp: Path, rate: float, clients: int, worker: str = "process")
                 if time.monotonic() > deadline:
                     raise SystemExit(f"the {IDENT_CONFIGS}-configuration job did not get to its last sweeps")
                 time.sleep(0.05)
-        out = asyncio.run(_load_through_identification(srv.url, job, rate, clients))
+        with _frozen_heap():
+            out = asyncio.run(_load_through_identification(srv.url, job, rate, clients))
     finally:
         srv.stop()
     w = out["window"]
@@ -541,7 +557,8 @@ def part_baseline(tmp: Path, job_doc: dict, seconds: float, rate: float, clients
             await asyncio.gather(*(_client(base, [path], per, seconds, k / rate, out) for k in range(clients)))
 
         t0 = time.time()
-        asyncio.run(load())
+        with _frozen_heap():
+            asyncio.run(load())
         lat = out["latency"]
         return {
             "requests": out["sent"],
