@@ -137,12 +137,6 @@ def sweeps_from_dict(d: Any) -> tuple[str | None, list[Sweep]]:
     return (robot if isinstance(robot, str) else None), out
 
 
-def fit_model(robot: str | None) -> RobotModel | None:
-    """The built-in model that a sweeps document's ``robot`` names, for the joint fit's term of the
-    held joints' errors (:func:`metrology.calibration.fit_sweeps`); None if it names none we know."""
-    return builtin_models().get(robot) if robot else None
-
-
 def sweeps_to_dict(sweeps: list[Sweep], robot: str | None = None) -> dict[str, Any]:
     return {
         "format": SWEEPS,

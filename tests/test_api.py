@@ -762,10 +762,8 @@ async def test_fits_turn_sweeps_into_poses(client, sweeps, truth):
             assert np.allclose(pose["position_mm"], t[:3, 3], atol=0.05)
             assert np.allclose(pose["rotation"], t[:3, :3], atol=2e-3)
             assert pose["covariance"] is None or np.array(pose["covariance"]).shape == (6, 6)
-    # the default joint fit of a built-in robot's sweeps models its held joints (ideal ones: about 0)
-    joint = conforms(await client.post("/v1/fits", json=cal), PosesDoc)["fit"]
-    anon = conforms(await client.post("/v1/fits", json={**cal, "robot": None}), PosesDoc)["fit"]
-    assert joint["held_joint_jitter_deg"] >= 0 and anon["held_joint_jitter_deg"] == 0
+    # the same joint fit as a calibration's (no held joints' term): the dashboard checks Table 4 with it
+    assert conforms(await client.post("/v1/fits", json=cal), PosesDoc)["fit"]["held_joint_jitter_deg"] == 0
     problem(await client.post("/v1/fits", json=cal, params={"method": "guess"}), 422, "method")
 
 

@@ -287,7 +287,6 @@ def test_fit_models_the_held_joints_of_a_robot_it_knows(tmp_path, capsys, truth)
         code, _, err = _run(capsys, "fit", str(path), "-o", str(out), *extra)
         assert code == 0, err
         jitter[(path.name, extra)] = json.loads(out.read_text())["fit"]["held_joint_jitter_deg"]
-    # a robot it knows: the term is fitted (realistic joints jitter by about 0.0005 deg); none: not used
-    assert 1e-4 < jitter[("named.json", ())] < 5e-3
-    assert jitter[("anon.json", ())] == 0.0
-    assert jitter[("anon.json", ("--robot", "ha06"))] == jitter[("named.json", ())]
+    # asked for with --robot: the term is fitted (realistic joints jitter by about 0.0005 deg); else not
+    assert 1e-4 < jitter[("anon.json", ("--robot", "ha06"))] < 5e-3
+    assert jitter[("named.json", ())] == jitter[("anon.json", ())] == 0.0

@@ -50,8 +50,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from metrology.calibration import fit_sweeps
     from service import formats
 
-    robot, sweeps = _sweeps(args.sweeps)
-    model = formats.robot_from_arg(args.robot) if args.robot else formats.fit_model(robot)
+    _, sweeps = _sweeps(args.sweeps)
+    model = formats.robot_from_arg(args.robot) if args.robot else None
     fits = _in_file(args.sweeps, fit_sweeps, sweeps, args.method, args.sigma, None, "sweeps", model)
     for warning in fits.warnings:
         print(f"warning: {args.sweeps}: {warning}", file=sys.stderr)
@@ -247,8 +247,8 @@ def register_files(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--sigma", type=float, help="point noise per axis in mm (default: from residuals)")
     f.add_argument(
         "--robot",
-        help="built-in robot name or arcpose.robot/1 file (default: the sweeps file's robot, if built in): "
-        "the joint fit then also models the held joints' non-repeatable errors",
+        help="built-in robot name or arcpose.robot/1 file: the joint fit then also models the held joints' "
+        "non-repeatable errors (an honest pose covariance on real joints; calibrate's own fit does not)",
     )
     f.set_defaults(func=cmd_fit)
 

@@ -299,8 +299,12 @@ class JobRunner:
         in flight may be taking is asked again once the claim has returned (seconds, at most)."""
         deadline = time.monotonic() + CLAIM_WAIT_S
         while True:
-            held, done, why = await call_on(self._loop, lambda: self.request(job_id, action))
-            if held or not self._claiming or time.monotonic() > deadline:
+            # whether a claim is in flight, read on the runner's loop in the same step as the request:
+            # read afterwards, from this loop, a claim that returned meanwhile looked like no claim
+            held, done, why, claiming = await call_on(
+                self._loop, lambda: (*self.request(job_id, action), self._claiming)
+            )
+            if held or not claiming or time.monotonic() > deadline:
                 return held, done, why
             await asyncio.sleep(0.005)
 

@@ -42,8 +42,8 @@ CALIBRATION_DOC = (
 
 
 def _fits(doc: dict[str, Any], method: str) -> dict:
-    robot, sweeps = formats.sweeps_from_dict(doc)
-    return formats.poses_to_dict(fit_sweeps(sweeps, method, model=formats.fit_model(robot)))
+    _, sweeps = formats.sweeps_from_dict(doc)
+    return formats.poses_to_dict(fit_sweeps(sweeps, method))
 
 
 @router.post("/fits", response_model=PosesDoc, openapi_extra=request_body(SweepsDocument, SWEEPS_DOC))
